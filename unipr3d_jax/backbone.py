@@ -1,0 +1,122 @@
+"""The VGGT aggregator: DINOv2 patch tokens, then alternating frame and global attention across frames."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from unipr3d_jax.attention import patch_positions
+from unipr3d_jax.config import BackboneConfig
+from unipr3d_jax.dinov2 import DinoV2
+from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch
+from unipr3d_jax.layers import Block
+
+AGGREGATOR_NORM_EPS = 1e-5  # PyTorch's LayerNorm default, used by every aggregator block
+AGGREGATOR_LAYER_SCALE_INIT = 0.01
+_TOKEN_INIT = nn.initializers.normal(0.02)
+
+
+def resolve_layers(return_layers, depth: int) -> tuple[int, ...]:
+    """Turns None (last layer), "all" or a sequence of (possibly negative) indices into sorted-as-given indices."""
+    if return_layers is None:
+        return (depth - 1,)
+    if isinstance(return_layers, str):
+        if return_layers != "all":
+            raise ValueError(f"return_layers must be None, 'all' or a sequence of layer indices, got {return_layers!r}")
+        return tuple(range(depth))
+    if not isinstance(return_layers, Sequence) or not return_layers:
+        raise ValueError(f"return_layers must be None, 'all' or a non-empty sequence of indices, got {return_layers!r}")
+    resolved = []
+    for index in return_layers:
+        if not isinstance(index, int) or not -depth <= index < depth:
+            raise ValueError(f"return_layers entry {index!r} is not a layer index in [-{depth}, {depth})")
+        resolved.append(index % depth)
+    return tuple(resolved)
+
+
+def expand_special_tokens(token, batch: int, frames: int):
+    """(1, 2, X, C) learned tokens to (batch, frames, X, C): slot 0 for frame 0, slot 1 for every later frame."""
+    first = token[:, :1]
+    later = jnp.broadcast_to(token[:, 1:2], (1, frames - 1) + token.shape[2:])
+    tokens = jnp.concatenate([first, later], axis=1)
+    return jnp.broadcast_to(tokens, (batch,) + tokens.shape[1:])
+
+
+class VGGTBackbone(nn.Module):
+    """VGGT's aggregator on images (B, S, H, W, 3) in [0, 1].
+
+    Returns a dict with the DINOv2 outputs `dino_cls` (B, S, C), `dino_registers` (B, S, R, C), `dino_patches`
+    (B, S, P, C), the requested aggregator layers `layers` (L, B, S, 1 + R + P, 2C), each the concatenation of a
+    frame-block output and the following global-block output, and `patch_start_idx` (1 + R).
+
+    `frame_mask` (B, S), True for real frames, removes padded frames from every global attention; frame 0 of each
+    sequence is the anchor and must be real.
+    """
+
+    config: BackboneConfig
+
+    @nn.compact
+    def __call__(self, images, frame_mask=None, return_layers=None):
+        c = self.config
+        check_image_batch(images, c.patch_size)
+        batch, frames, height, width, _ = images.shape
+        layers_to_return = resolve_layers(return_layers, c.depth)
+        key_mask = self._global_key_mask(frame_mask, batch, frames, height, width)
+
+        x = (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
+        dino = DinoV2(c, name="patch_embed")(x.reshape(batch * frames, height, width, 3))
+        dino = {k: v.reshape((batch, frames) + v.shape[1:]) for k, v in dino.items()}
+
+        camera_token = self.param("camera_token", _TOKEN_INIT, (1, 2, 1, c.embed_dim))
+        register_token = self.param("register_token", _TOKEN_INIT, (1, 2, c.num_register_tokens, c.embed_dim))
+        tokens = jnp.concatenate([expand_special_tokens(camera_token, batch, frames),
+                                  expand_special_tokens(register_token, batch, frames),
+                                  dino["patches"]], axis=2)
+        tokens_per_frame = tokens.shape[2]
+        positions = patch_positions(height // c.patch_size, width // c.patch_size, c.patch_start_idx)
+        sequence_positions = jnp.tile(positions, (frames, 1))  # global attention reuses per-frame positions
+
+        outputs = {}
+        for i in range(max(layers_to_return) + 1):
+            frame_out = self._block(f"frame_blocks_{i}")(
+                tokens.reshape(batch * frames, tokens_per_frame, c.embed_dim), positions)
+            frame_out = frame_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
+            global_out = self._block(f"global_blocks_{i}")(
+                frame_out.reshape(batch, frames * tokens_per_frame, c.embed_dim), sequence_positions, key_mask)
+            tokens = global_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
+            if i in layers_to_return:
+                outputs[i] = jnp.concatenate([frame_out, tokens], axis=-1)
+
+        return {
+            "dino_cls": dino["cls"],
+            "dino_registers": dino["registers"],
+            "dino_patches": dino["patches"],
+            "layers": jnp.stack([outputs[i] for i in layers_to_return]),
+            "patch_start_idx": c.patch_start_idx,
+        }
+
+    def _block(self, name: str) -> Block:
+        c = self.config
+        return Block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
+                     layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
+                     name=name)
+
+    def _global_key_mask(self, frame_mask, batch, frames, height, width):
+        if frame_mask is None:
+            return None
+        if tuple(frame_mask.shape) != (batch, frames) or frame_mask.dtype != jnp.bool_:
+            raise ValueError(f"frame_mask must be boolean (batch, frames) = {(batch, frames)}, "
+                             f"got {frame_mask.dtype} {tuple(frame_mask.shape)}")
+        c = self.config
+        tokens_per_frame = c.patch_start_idx + (height // c.patch_size) * (width // c.patch_size)
+        key_valid = jnp.repeat(frame_mask, tokens_per_frame, axis=1)
+        return key_valid[:, None, None, :]  # (batch, heads, queries, keys) by broadcasting
+
+
+def init_backbone(config: BackboneConfig, rng, image_hw: tuple[int, int] = (28, 28), frames: int = 2):
+    """Random parameters for a backbone of this config (frames >= 2 so both token slots are used)."""
+    model = VGGTBackbone(config)
+    images = jnp.zeros((1, frames) + tuple(image_hw) + (3,), jnp.float32)
+    return model, model.init(rng, images)

@@ -1,0 +1,111 @@
+"""Reading PyTorch checkpoints as untrusted data: safetensors without torch, `.pt` pickles only through
+`torch.load(weights_only=True)`, one tensor at a time."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+SAFETENSORS_SUFFIXES = (".safetensors",)
+TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
+WRAPPER_KEYS = ("state_dict", "model")  # a state dict may be nested under one of these
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read as the expected tensors."""
+
+
+class TensorSource:
+    """Named tensors of one checkpoint file: shapes are known up front, values are read on demand."""
+
+    def __init__(self, path: Path, fmt: str, shapes: dict[str, tuple[int, ...]], dtypes: dict[str, str], getter):
+        self.path, self.format, self.shapes, self.dtypes, self._get = path, fmt, shapes, dtypes, getter
+
+    def keys(self) -> list[str]:
+        return list(self.shapes)
+
+    def get(self, key: str) -> np.ndarray:
+        """The tensor as a float32 numpy array (a copy that owns its memory or a view of a memory map)."""
+        return self._get(key)
+
+
+def open_checkpoint(path: str | os.PathLike) -> TensorSource:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.suffix in SAFETENSORS_SUFFIXES:
+        return _open_safetensors(path)
+    if path.suffix in TORCH_SUFFIXES:
+        return _open_torch(path)
+    raise CheckpointError(f"{path}: unknown checkpoint type {path.suffix!r}; expected one of "
+                          f"{SAFETENSORS_SUFFIXES + TORCH_SUFFIXES}")
+
+
+def _open_safetensors(path: Path) -> TensorSource:
+    from safetensors import safe_open
+
+    try:
+        handle = safe_open(os.fspath(path), framework="numpy")
+        keys = list(handle.keys())
+        slices = {k: handle.get_slice(k) for k in keys}
+    except Exception as error:  # safetensors raises its own error types for a corrupt header
+        raise CheckpointError(f"{path}: not a readable safetensors file ({error})") from error
+    shapes = {k: tuple(s.get_shape()) for k, s in slices.items()}
+    dtypes = {k: str(s.get_dtype()) for k, s in slices.items()}
+
+    def get(key: str) -> np.ndarray:
+        if dtypes[key] not in ("F32", "F16", "F64"):
+            raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a float32 checkpoint")
+        return np.asarray(handle.get_tensor(key), dtype=np.float32)
+
+    return TensorSource(path, "safetensors", shapes, dtypes, get)
+
+
+def _open_torch(path: Path) -> TensorSource:
+    try:
+        import torch
+    except ImportError as error:
+        raise CheckpointError(f"{path}: reading PyTorch pickles needs torch (pip install 'unipr3d-jax[torch]'), "
+                              "or convert the file to .safetensors") from error
+    try:
+        obj = torch.load(os.fspath(path), map_location="cpu", weights_only=True, mmap=True)
+    except pickle.UnpicklingError as error:
+        raise CheckpointError(
+            f"{path}: refused to load: the pickle asks for objects beyond tensors and plain containers, which could "
+            f"run arbitrary code. Only weights-only checkpoints are read; convert it to .safetensors in a trusted "
+            f"environment. ({str(error).splitlines()[0]})") from error
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({error})") from error
+    state = _unwrap(obj, path)
+    shapes = {k: tuple(t.shape) for k, t in state.items()}
+    dtypes = {k: str(t.dtype).removeprefix("torch.") for k, t in state.items()}
+
+    def get(key: str) -> np.ndarray:
+        tensor = state[key]
+        if not tensor.is_floating_point():
+            raise CheckpointError(f"{path}: tensor {key!r} has dtype {tensor.dtype}; expected floating point")
+        return tensor.detach().float().numpy()
+
+    return TensorSource(path, "torch", shapes, dtypes, get)
+
+
+def _unwrap(obj, path: Path) -> dict:
+    import torch
+
+    for _ in range(2):
+        if isinstance(obj, dict) and not any(isinstance(v, torch.Tensor) for v in obj.values()):
+            wrapper = next((k for k in WRAPPER_KEYS if isinstance(obj.get(k), dict)), None)
+            if wrapper is None:
+                break
+            obj = obj[wrapper]
+    if not isinstance(obj, dict) or not obj:
+        raise CheckpointError(f"{path}: expected a state dict of tensors (possibly under {WRAPPER_KEYS}), "
+                              f"got {type(obj).__name__}")
+    not_tensors = sorted(k for k, v in obj.items() if not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise CheckpointError(f"{path}: state dict entries that are not tensors: {not_tensors[:10]}")
+    return obj
+

@@ -1,0 +1,46 @@
+"""Checks and loading for the images the backbone accepts: float32 (B, S, H, W, 3) in [0, 1]."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def check_image_batch(images, patch_size: int, name: str = "images") -> None:
+    """Shape and dtype checks that hold at trace time (no values are read)."""
+    shape, dtype = tuple(images.shape), np.dtype(images.dtype)
+    if len(shape) != 5 or shape[-1] != 3:
+        raise ValueError(f"{name} must be (batch, frames, height, width, 3) RGB, got shape {shape}")
+    if dtype != np.float32:
+        raise ValueError(f"{name} must be float32 in [0, 1], got dtype {dtype}")
+    height, width = shape[2:4]
+    if height < patch_size or width < patch_size or height % patch_size or width % patch_size:
+        raise ValueError(f"{name} height and width must be positive multiples of the patch size {patch_size}, "
+                         f"got {height}x{width}")
+
+
+def check_image_range(images, name: str = "images") -> None:
+    """Host-side value check: catches 0-255 images passed where [0, 1] is expected."""
+    images = np.asarray(images)
+    if images.size and not np.isfinite(images).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    if images.size and (images.min() < 0.0 or images.max() > 1.0):
+        raise ValueError(f"{name} values must lie in [0, 1], found [{images.min():.4g}, {images.max():.4g}]; "
+                         "divide 8-bit images by 255")
+
+
+def load_image(path: str | os.PathLike, size_hw: tuple[int, int]) -> np.ndarray:
+    """Reads an image file as float32 RGB (H, W, 3) in [0, 1], resized to size_hw with area interpolation."""
+    import cv2
+
+    bgr = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: not a readable image file")
+    height, width = size_hw
+    if bgr.shape[:2] != (height, width):
+        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)
+    return (bgr[..., ::-1].astype(np.float32) / 255.0).copy()

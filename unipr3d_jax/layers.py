@@ -1,0 +1,78 @@
+"""Transformer building blocks shared by the DINOv2 encoder and the VGGT aggregator."""
+
+from __future__ import annotations
+
+import functools
+
+import flax.linen as nn
+
+from unipr3d_jax.attention import dot_product_attention, rope_2d
+
+# PyTorch's LayerNorm computes the variance in two passes; Flax's fast variance (E[x^2] - E[x]^2) differs in float32.
+LayerNorm = functools.partial(nn.LayerNorm, use_fast_variance=False)
+
+
+class LayerScale(nn.Module):
+    init_value: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],))
+        return x * gamma
+
+
+class Mlp(nn.Module):
+    hidden_dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        width = x.shape[-1]
+        x = nn.Dense(self.hidden_dim, name="fc1")(x)
+        x = nn.gelu(x, approximate=False)  # the reference uses the exact erf GELU
+        return nn.Dense(width, name="fc2")(x)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention; optionally LayerNorm on q and k, then 2D RoPE (the VGGT aggregator's order)."""
+
+    num_heads: int
+    qk_norm: bool = False
+    qk_norm_eps: float = 1e-5
+    rope_frequency: float = 100.0
+    implementation: str | None = None
+
+    @nn.compact
+    def __call__(self, x, positions=None, mask=None):
+        batch, tokens, width = x.shape
+        head_dim = width // self.num_heads
+        qkv = nn.Dense(3 * width, name="qkv")(x).reshape(batch, tokens, 3, self.num_heads, head_dim)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if self.qk_norm:
+            q = LayerNorm(epsilon=self.qk_norm_eps, name="q_norm")(q)
+            k = LayerNorm(epsilon=self.qk_norm_eps, name="k_norm")(k)
+        if positions is not None:
+            q = rope_2d(q, positions, self.rope_frequency)
+            k = rope_2d(k, positions, self.rope_frequency)
+        out = dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
+        return nn.Dense(width, name="proj")(out.reshape(batch, tokens, width))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + ls1(attn(norm1 x)), then x + ls2(mlp(norm2 x))."""
+
+    num_heads: int
+    mlp_dim: int
+    norm_eps: float
+    qk_norm: bool = False
+    rope_frequency: float = 100.0
+    layer_scale_init: float = 1.0
+    implementation: str | None = None
+
+    @nn.compact
+    def __call__(self, x, positions=None, mask=None):
+        attn = Attention(self.num_heads, qk_norm=self.qk_norm, rope_frequency=self.rope_frequency,
+                         implementation=self.implementation, name="attn")
+        h = attn(LayerNorm(epsilon=self.norm_eps, name="norm1")(x), positions, mask)
+        x = x + LayerScale(self.layer_scale_init, name="ls1")(h)
+        h = Mlp(self.mlp_dim, name="mlp")(LayerNorm(epsilon=self.norm_eps, name="norm2")(x))
+        return x + LayerScale(self.layer_scale_init, name="ls2")(h)
