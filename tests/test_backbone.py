@@ -1,0 +1,101 @@
+"""Backbone behaviour beyond parity: input checks, frame masks, layer selection, random initialisation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unipr3d_jax import init_backbone, load_backbone, preset
+from unipr3d_jax.attention import dot_product_attention
+from unipr3d_jax.images import check_image_range
+
+
+@pytest.fixture(scope="module")
+def backbone(fixtures_dir):
+    return load_backbone(fixtures_dir / "vggt_tiny.safetensors")
+
+
+def _images(batch, frames, height=28, width=42, seed=0):
+    return np.random.default_rng(seed).uniform(size=(batch, frames, height, width, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("images, message", [
+    (np.zeros((2, 28, 28, 3), np.float32), "batch, frames, height, width, 3"),
+    (np.zeros((1, 1, 28, 28, 4), np.float32), "batch, frames, height, width, 3"),
+    (np.zeros((1, 1, 28, 28, 3), np.float16), "float32"),
+    (np.zeros((1, 1, 28, 28, 3), np.uint8), "float32"),
+    (np.zeros((1, 1, 30, 28, 3), np.float32), "multiples of the patch size 14"),
+    (np.zeros((1, 1, 28, 0, 3), np.float32), "multiples of the patch size 14"),
+])
+def test_bad_images_raise_at_trace_time(backbone, images, message):
+    model, variables = backbone
+    with pytest.raises(ValueError, match=message):
+        jax.eval_shape(model.apply, variables, images)
+
+
+@pytest.mark.parametrize("values, message", [(255.0, r"\[0, 1\]"), (-0.5, r"\[0, 1\]"), (np.nan, "NaN")])
+def test_host_range_check(values, message):
+    images = _images(1, 1)
+    images[0, 0, 0, 0, 0] = values
+    with pytest.raises(ValueError, match=message):
+        check_image_range(images)
+    check_image_range(_images(1, 1))
+
+
+def test_padded_frames_are_invisible_to_real_ones(backbone):
+    model, variables = backbone
+    real = _images(2, 2)
+    padded = np.concatenate([real, _images(2, 1, seed=5)], axis=1)
+    mask = jnp.array([[True, True, False]] * 2)
+    forward = jax.jit(lambda v, x, m: model.apply(v, x, frame_mask=m, return_layers="all"))
+    unpadded = jax.jit(lambda v, x: model.apply(v, x, return_layers="all"))(variables, real)
+    masked = forward(variables, padded, mask)
+    np.testing.assert_allclose(masked["layers"][:, :, :2], unpadded["layers"], atol=2e-5)
+    unmasked = forward(variables, padded, jnp.ones((2, 3), bool))
+    assert np.abs(unmasked["layers"][:, :, :2] - unpadded["layers"]).max() > 1e-2
+
+
+def test_frame_mask_is_checked(backbone):
+    model, variables = backbone
+    with pytest.raises(ValueError, match="frame_mask must be boolean"):
+        model.apply(variables, _images(1, 2), frame_mask=jnp.ones((1, 3), bool))
+
+
+def test_layer_selection(backbone):
+    model, variables = backbone
+    images = _images(1, 2)
+    everything = model.apply(variables, images, return_layers="all")["layers"]
+    np.testing.assert_array_equal(model.apply(variables, images)["layers"], everything[-1:])
+    np.testing.assert_array_equal(model.apply(variables, images, return_layers=(1, 0))["layers"], everything[::-1])
+    np.testing.assert_array_equal(model.apply(variables, images, return_layers=[-2])["layers"], everything[:1])
+    with pytest.raises(ValueError, match="not a layer index"):
+        model.apply(variables, images, return_layers=(2,))
+
+
+def test_first_frame_gets_its_own_token_slot(backbone):
+    """A sequence's anchor differs from the same image placed later: slot 0 vs slot 1 of the learned tokens."""
+    model, variables = backbone
+    a, b = _images(1, 1, seed=1), _images(1, 1, seed=2)
+    ab = model.apply(variables, np.concatenate([a, b], axis=1))["layers"][0, 0]
+    ba = model.apply(variables, np.concatenate([b, a], axis=1))["layers"][0, 0]
+    assert np.abs(ab[0] - ba[1]).max() > 1e-2
+
+
+def test_attention_rejects_wrong_layout():
+    q = jnp.zeros((2, 10, 4, 16))
+    with pytest.raises(ValueError, match="batch, tokens, heads, head_dim"):
+        dot_product_attention(q, jnp.zeros((2, 4, 10, 16)), jnp.zeros((2, 4, 10, 16)))
+
+
+def test_random_init_matches_config_and_converter_tree():
+    from unipr3d_jax.convert import target_shapes
+    from flax import traverse_util
+
+    config = preset("tiny", depth=3)
+    model, variables = init_backbone(config, jax.random.key(0))
+    shapes = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables["params"]).items()}
+    assert shapes == target_shapes(config)
+    assert shapes[("frame_blocks_2", "mlp", "fc1", "kernel")] == (64, 256)
+    out = model.apply(variables, _images(1, 2))
+    assert out["layers"].shape == (1, 1, 2, 5 + 6, 128)
+    assert np.isfinite(out["layers"]).all()
