@@ -12,7 +12,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(PY) -m unipr3d_jax.demo --workdir runs/demo
+	$(PY) -m unipr3d_jax.demo --checkpoint tests/fixtures/vggt_tiny.safetensors --workdir runs/demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

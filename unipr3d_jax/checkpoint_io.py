@@ -19,17 +19,30 @@ class CheckpointError(ValueError):
 
 
 class TensorSource:
-    """Named tensors of one checkpoint file: shapes are known up front, values are read on demand."""
+    """Named tensors of one checkpoint file: shapes are known up front, values are read on demand.
 
-    def __init__(self, path: Path, fmt: str, shapes: dict[str, tuple[int, ...]], dtypes: dict[str, str], getter):
-        self.path, self.format, self.shapes, self.dtypes, self._get = path, fmt, shapes, dtypes, getter
+    The file stays memory-mapped until `close()` (or the end of a `with` block), which releases its pages.
+    """
 
-    def keys(self) -> list[str]:
-        return list(self.shapes)
+    def __init__(self, path: Path, fmt: str, shapes: dict[str, tuple[int, ...]], dtypes: dict[str, str], opened,
+                 getter):
+        self.path, self.format, self.shapes, self.dtypes = path, fmt, shapes, dtypes
+        self._opened, self._getter = opened, getter
 
     def get(self, key: str) -> np.ndarray:
         """The tensor as a float32 numpy array (a copy that owns its memory or a view of a memory map)."""
-        return self._get(key)
+        if self._opened is None:
+            raise CheckpointError(f"{self.path}: read after close()")
+        return self._getter(self._opened, key)
+
+    def close(self) -> None:
+        self._opened = None
+
+    def __enter__(self) -> "TensorSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def open_checkpoint(path: str | os.PathLike) -> TensorSource:
@@ -56,12 +69,12 @@ def _open_safetensors(path: Path) -> TensorSource:
     shapes = {k: tuple(s.get_shape()) for k, s in slices.items()}
     dtypes = {k: str(s.get_dtype()) for k, s in slices.items()}
 
-    def get(key: str) -> np.ndarray:
+    def get(opened, key: str) -> np.ndarray:
         if dtypes[key] not in ("F32", "F16", "F64"):
             raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a float32 checkpoint")
-        return np.asarray(handle.get_tensor(key), dtype=np.float32)
+        return np.asarray(opened.get_tensor(key), dtype=np.float32)
 
-    return TensorSource(path, "safetensors", shapes, dtypes, get)
+    return TensorSource(path, "safetensors", shapes, dtypes, handle, get)
 
 
 def _open_torch(path: Path) -> TensorSource:
@@ -83,13 +96,13 @@ def _open_torch(path: Path) -> TensorSource:
     shapes = {k: tuple(t.shape) for k, t in state.items()}
     dtypes = {k: str(t.dtype).removeprefix("torch.") for k, t in state.items()}
 
-    def get(key: str) -> np.ndarray:
-        tensor = state[key]
+    def get(opened, key: str) -> np.ndarray:
+        tensor = opened[key]
         if not tensor.is_floating_point():
             raise CheckpointError(f"{path}: tensor {key!r} has dtype {tensor.dtype}; expected floating point")
         return tensor.detach().float().numpy()
 
-    return TensorSource(path, "torch", shapes, dtypes, get)
+    return TensorSource(path, "torch", shapes, dtypes, state, get)
 
 
 def _unwrap(obj, path: Path) -> dict:

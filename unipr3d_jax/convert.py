@@ -160,12 +160,17 @@ def plan_conversion(shapes: dict[str, tuple[int, ...]], config: BackboneConfig):
 
 
 def convert_source(source: TensorSource, **overrides):
-    """Returns (config, params as a nested dict of numpy arrays, report)."""
+    """Returns (config, params as a nested dict of host-resident jax arrays, report).
+
+    Each tensor is read, transposed and moved into a jax array before the next one is read; jax arrays (unlike
+    numpy ones) are written by Orbax without an extra full copy, so peak memory stays near 1.5x the checkpoint.
+    """
     config, notes = infer_config(source.shapes, **overrides)
     plan, dropped = plan_conversion(source.shapes, config)
+    host = jax.devices("cpu")[0]
     flat = {}
     for path, key in plan.items():
-        flat[path] = to_flax_layout(path[-1], source.get(key))
+        flat[path] = jax.device_put(to_flax_layout(path[-1], source.get(key)), host)
     params = traverse_util.unflatten_dict(flat)
     by_reason = collections.defaultdict(list)
     for key in dropped:
@@ -220,8 +225,9 @@ def main(argv=None) -> int:
                                                            "default: the aggregator's)")
     args = parser.parse_args(argv)
     try:
-        config, params, report = convert_source(open_checkpoint(args.src), num_heads=args.num_heads,
-                                                dino_num_heads=args.dino_num_heads)
+        with open_checkpoint(args.src) as source:
+            config, params, report = convert_source(source, num_heads=args.num_heads,
+                                                    dino_num_heads=args.dino_num_heads)
         dst = write_converted(args.dst, config, params, report)
     except (CheckpointError, ConversionError, FileExistsError) as error:
         print(f"error: {error}", file=sys.stderr)

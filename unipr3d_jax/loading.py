@@ -30,7 +30,8 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
     if src.is_dir():
         config, params = _load_converted(src, overrides)
     else:
-        config, params, _ = convert_source(open_checkpoint(src), **overrides)
+        with open_checkpoint(src) as source:
+            config, params, _ = convert_source(source, **overrides)
     return VGGTBackbone(config), {"params": jax.device_put(params)}
 
 
@@ -56,6 +57,5 @@ def _load_converted(directory: Path, overrides: dict):
                        for p, s in expected.items() if p in stored_shapes and stored_shapes[p] != s)
         raise ConversionError(f"{directory}: stored parameters do not match {CONFIG_FILE}: missing {missing}, "
                               f"unexpected {extra}, shape mismatches {wrong}")
-    target = traverse_util.unflatten_dict({p: np.zeros(s, np.float32) for p, s in expected.items()})
-    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), target)
+    target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32) for p, s in expected.items()})
     return config, checkpointer.restore(directory.absolute() / PARAMS_DIR, target)

@@ -1,0 +1,76 @@
+"""Peak memory and time of converting a full-size VGGT-1B checkpoint.
+
+Writes a synthetic checkpoint with the real layout (tests/fixtures/vggt_full_keys.json: 1,797 tensors,
+1.26 B parameters, random values) into a temporary directory, converts it with `python -m unipr3d_jax.convert` in
+a child process and reports the child's peak resident memory against the checkpoint size. Needs about 10 GB of disk.
+
+    python benchmarks/convert_memory.py [--format safetensors|pt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import report  # noqa: E402
+
+KEYS_FILE = Path(__file__).parents[1] / "tests" / "fixtures" / "vggt_full_keys.json"
+
+
+def write_safetensors(path: Path, layout: list[dict], rng) -> None:
+    """Streams tensors to disk one at a time, so the writer never holds the whole checkpoint."""
+    header, offset = {"__metadata__": {"format": "pt"}}, 0
+    for entry in layout:
+        size = int(np.prod(entry["shape"])) * 4
+        header[entry["key"]] = {"dtype": "F32", "shape": entry["shape"], "data_offsets": [offset, offset + size]}
+        offset += size
+    encoded = json.dumps(header, separators=(",", ":")).encode()
+    encoded += b" " * (-len(encoded) % 8)
+    with open(path, "wb") as f:
+        f.write(len(encoded).to_bytes(8, "little"))
+        f.write(encoded)
+        for entry in layout:
+            f.write(rng.standard_normal(entry["shape"], dtype=np.float32).tobytes())
+
+
+def write_pt(path: Path, layout: list[dict], rng) -> None:
+    import torch
+
+    torch.save({e["key"]: torch.from_numpy(rng.standard_normal(e["shape"], dtype=np.float32)) for e in layout}, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--format", choices=["safetensors", "pt"], default="safetensors")
+    parser.add_argument("--tmpdir", help="where to write the ~5 GB checkpoint and its conversion")
+    args = parser.parse_args()
+    layout = json.loads(KEYS_FILE.read_text())["keys"]
+    with tempfile.TemporaryDirectory(dir=args.tmpdir) as tmp:
+        source = Path(tmp) / f"model.{args.format}"
+        start = time.perf_counter()
+        (write_safetensors if args.format == "safetensors" else write_pt)(source, layout, np.random.default_rng(0))
+        write_s = time.perf_counter() - start
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "unipr3d_jax.convert", str(source), str(Path(tmp) / "converted"),
+                        "--dino-num-heads", "16"], check=True)
+        convert_s = time.perf_counter() - start
+        peak_bytes = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+        checkpoint_bytes = source.stat().st_size
+        converted_bytes = sum(p.stat().st_size for p in (Path(tmp) / "converted").rglob("*") if p.is_file())
+    row = {"format": args.format, "tensors": len(layout), "checkpoint_GB": checkpoint_bytes / 1e9,
+           "converted_GB": converted_bytes / 1e9, "peak_rss_GB": peak_bytes / 1e9,
+           "peak_over_checkpoint": peak_bytes / checkpoint_bytes, "write_s": write_s, "convert_s": convert_s}
+    report(f"convert_memory_{args.format}", [row], list(row))
+
+
+if __name__ == "__main__":
+    main()

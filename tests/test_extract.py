@@ -1,0 +1,42 @@
+"""The image-file entry points: `python -m unipr3d_jax.demo` and `python -m unipr3d_jax.extract`."""
+
+import numpy as np
+
+from unipr3d_jax import load_backbone
+from unipr3d_jax.demo import main as demo_main
+from unipr3d_jax.extract import main as extract_main
+from unipr3d_jax.images import load_image
+
+
+def test_demo_features_equal_a_direct_forward(tmp_path, fixtures_dir):
+    checkpoint = fixtures_dir / "vggt_tiny.safetensors"
+    assert demo_main(["--checkpoint", str(checkpoint), "--workdir", str(tmp_path), "--frames", "3",
+                      "--size", "28x42"]) == 0
+    saved = np.load(tmp_path / "features.npz")
+    frames = np.stack([load_image(tmp_path / f"street_{i:02d}.png", (28, 42)) for i in range(3)])
+    assert frames.min() >= 0 and frames.max() <= 1 and frames.std() > 0.1
+    model, variables = load_backbone(checkpoint)
+    direct = model.apply(variables, frames[None], return_layers="all")
+    assert saved["layers"].shape == (2, 1, 3, 5 + 6, 128)
+    np.testing.assert_allclose(saved["layers"], direct["layers"], atol=1e-5)
+    np.testing.assert_allclose(saved["dino_cls"], direct["dino_cls"], atol=1e-5)
+
+
+def test_extract_separate_frames_and_bad_files(tmp_path, fixtures_dir, capsys):
+    import cv2
+
+    image = (np.random.default_rng(0).uniform(size=(40, 50, 3)) * 255).astype(np.uint8)
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / name), image)
+    out = tmp_path / "f.npz"
+    checkpoint = str(fixtures_dir / "vggt_tiny.safetensors")
+    assert extract_main([str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--checkpoint", checkpoint,
+                         "--size", "28x28", "--separate", "--out", str(out)]) == 0
+    cls = np.load(out)["dino_cls"]
+    assert cls.shape == (2, 1, 64)
+    np.testing.assert_allclose(cls[0], cls[1], atol=1e-6)  # identical files, independent sequences
+
+    (tmp_path / "broken.png").write_bytes(b"not an image")
+    assert extract_main([str(tmp_path / "broken.png"), "--checkpoint", checkpoint, "--size", "28x28",
+                         "--out", str(out)]) == 1
+    assert "broken.png: not a readable image file" in capsys.readouterr().err

@@ -1,0 +1,71 @@
+"""Backbone features for image files.
+
+    python -m unipr3d_jax.extract --checkpoint CKPT --size 392x518 --out features.npz frame0.png frame1.png ...
+
+The images form one sequence (first file = anchor frame) unless --separate is given, in which case each image is its
+own single-frame sequence. The .npz holds dino_cls, dino_registers, dino_patches and the requested `layers`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from unipr3d_jax.images import check_image_range, load_image
+from unipr3d_jax.loading import load_backbone
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"--size must look like 392x518 (height x width), got {text!r}") from error
+    return height, width
+
+
+def parse_layers(text: str):
+    if text in ("all", "last"):
+        return "all" if text == "all" else None
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"--layers must be 'last', 'all' or indices like 0,-1; got {text!r}") from error
+
+
+def extract_features(model, variables, images: np.ndarray, return_layers=None) -> dict[str, np.ndarray]:
+    """images: float32 (B, S, H, W, 3) in [0, 1]; returns host arrays."""
+    check_image_range(images)
+    out = jax.jit(lambda v, x: model.apply(v, x, return_layers=return_layers))(variables, images)
+    return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.extract", description=__doc__.split("\n")[0])
+    parser.add_argument("images", nargs="+", type=Path, help="image files (frames of one sequence, in order)")
+    parser.add_argument("--checkpoint", required=True, help="VGGT checkpoint file or converted directory")
+    parser.add_argument("--size", type=parse_size, default=(392, 518), help="HxW, multiples of 14 (default 392x518)")
+    parser.add_argument("--layers", type=parse_layers, default=None, help="'last' (default), 'all' or 0,-1,...")
+    parser.add_argument("--separate", action="store_true", help="treat every image as its own sequence")
+    parser.add_argument("--out", type=Path, required=True, help="output .npz")
+    args = parser.parse_args(argv)
+    try:
+        frames = np.stack([load_image(p, args.size) for p in args.images])
+        images = frames[:, None] if args.separate else frames[None]
+        model, variables = load_backbone(args.checkpoint)
+        features = extract_features(model, variables, images, args.layers)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    np.savez(args.out, **features)
+    for name, value in features.items():
+        print(f"{name:16s} {str(np.shape(value)):28s}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
