@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import multiprocessing
+import os
 import subprocess
 import sys
 import tempfile
@@ -48,27 +49,47 @@ def write_pt(path: Path, layout: list[dict], rng) -> None:
     torch.save({e["key"]: torch.from_numpy(rng.standard_normal(e["shape"], dtype=np.float32)) for e in layout}, path)
 
 
+def write_checkpoint(path: Path, fmt: str) -> None:
+    layout = json.loads(KEYS_FILE.read_text())["keys"]
+    (write_safetensors if fmt == "safetensors" else write_pt)(path, layout, np.random.default_rng(0))
+
+
+def converter_peak_rss(source: Path, destination: Path) -> int:
+    """Runs the converter CLI in a child process and returns that child's own peak RSS in bytes."""
+    child = subprocess.Popen([sys.executable, "-m", "unipr3d_jax.convert", str(source), str(destination),
+                              "--dino-num-heads", "16"])
+    _, status, usage = os.wait4(child.pid, 0)
+    child.returncode = os.waitstatus_to_exitcode(status)
+    if child.returncode:
+        raise SystemExit(f"conversion failed with exit code {child.returncode}")
+    return usage.ru_maxrss * 1024
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--format", choices=["safetensors", "pt"], default="safetensors")
     parser.add_argument("--tmpdir", help="where to write the ~5 GB checkpoint and its conversion")
     args = parser.parse_args()
-    layout = json.loads(KEYS_FILE.read_text())["keys"]
     with tempfile.TemporaryDirectory(dir=args.tmpdir) as tmp:
         source = Path(tmp) / f"model.{args.format}"
         start = time.perf_counter()
-        (write_safetensors if args.format == "safetensors" else write_pt)(source, layout, np.random.default_rng(0))
+        # Written by a separate process: a child forked from a parent that held the whole checkpoint in memory
+        # would start with the parent's peak RSS and spoil the measurement.
+        writer = multiprocessing.get_context("spawn").Process(target=write_checkpoint, args=(source, args.format))
+        writer.start()
+        writer.join()
+        if writer.exitcode:
+            raise SystemExit(f"writing the synthetic checkpoint failed with exit code {writer.exitcode}")
         write_s = time.perf_counter() - start
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "unipr3d_jax.convert", str(source), str(Path(tmp) / "converted"),
-                        "--dino-num-heads", "16"], check=True)
+        peak_bytes = converter_peak_rss(source, Path(tmp) / "converted")
         convert_s = time.perf_counter() - start
-        peak_bytes = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
         checkpoint_bytes = source.stat().st_size
         converted_bytes = sum(p.stat().st_size for p in (Path(tmp) / "converted").rglob("*") if p.is_file())
-    row = {"format": args.format, "tensors": len(layout), "checkpoint_GB": checkpoint_bytes / 1e9,
-           "converted_GB": converted_bytes / 1e9, "peak_rss_GB": peak_bytes / 1e9,
-           "peak_over_checkpoint": peak_bytes / checkpoint_bytes, "write_s": write_s, "convert_s": convert_s}
+    row = {"format": args.format, "tensors": len(json.loads(KEYS_FILE.read_text())["keys"]),
+           "checkpoint_GB": checkpoint_bytes / 1e9, "converted_GB": converted_bytes / 1e9,
+           "peak_rss_GB": peak_bytes / 1e9, "peak_over_checkpoint": peak_bytes / checkpoint_bytes,
+           "write_s": write_s, "convert_s": convert_s}
     report(f"convert_memory_{args.format}", [row], list(row))
 
 

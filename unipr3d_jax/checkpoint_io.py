@@ -30,7 +30,7 @@ class TensorSource:
         self._opened, self._getter = opened, getter
 
     def get(self, key: str) -> np.ndarray:
-        """The tensor as a float32 numpy array (a copy that owns its memory or a view of a memory map)."""
+        """The tensor as a float32 numpy array that owns its memory (never a view of the file's memory map)."""
         if self._opened is None:
             raise CheckpointError(f"{self.path}: read after close()")
         return self._getter(self._opened, key)
@@ -100,7 +100,8 @@ def _open_torch(path: Path) -> TensorSource:
         tensor = opened[key]
         if not tensor.is_floating_point():
             raise CheckpointError(f"{path}: tensor {key!r} has dtype {tensor.dtype}; expected floating point")
-        return tensor.detach().float().numpy()
+        # A copy: a view would keep the whole memory-mapped file alive inside the converted (aliasing) jax array.
+        return tensor.detach().float().numpy().copy()
 
     return TensorSource(path, "torch", shapes, dtypes, state, get)
 

@@ -191,13 +191,18 @@ def convert_source(source: TensorSource, **overrides):
     return config, params, report
 
 
+def check_output_free(dst: str | os.PathLike) -> Path:
+    dst = Path(dst).absolute()
+    if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
+        raise FileExistsError(f"{dst}: already exists; choose a new output directory or remove it")
+    return dst
+
+
 def write_converted(dst: str | os.PathLike, config: BackboneConfig, params, report) -> Path:
     """Writes params (Orbax), config and report into a temporary sibling, then renames it to dst."""
     import orbax.checkpoint as ocp
 
-    dst = Path(dst).absolute()
-    if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
-        raise FileExistsError(f"{dst}: already exists; choose a new output directory or remove it")
+    dst = check_output_free(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     staging = dst.parent / f".{dst.name}.partial-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
@@ -225,6 +230,7 @@ def main(argv=None) -> int:
                                                            "default: the aggregator's)")
     args = parser.parse_args(argv)
     try:
+        check_output_free(args.dst)  # before the minutes a full-size conversion takes
         with open_checkpoint(args.src) as source:
             config, params, report = convert_source(source, num_heads=args.num_heads,
                                                     dino_num_heads=args.dino_num_heads)

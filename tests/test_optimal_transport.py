@@ -1,0 +1,70 @@
+"""Sinkhorn and GeM against SALAD's PyTorch outputs (tests/fixtures/salad_tiny.*, gem_tiny.*)."""
+
+import jax
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from unipr3d_jax.optimal_transport import dustbin_marginals, gem, l2_normalize, log_sinkhorn, matching_log_probs
+
+BOUND = 2e-5
+
+
+@pytest.fixture(scope="module")
+def salad(fixtures_dir):
+    return load_file(fixtures_dir / "salad_tiny.safetensors")
+
+
+def test_marginals(salad):
+    log_a, log_b = dustbin_marginals(8, 20)
+    np.testing.assert_allclose(np.broadcast_to(log_a, (3, 9)), salad["out.log_a"], atol=1e-6)
+    np.testing.assert_allclose(np.broadcast_to(log_b, (3, 20)), salad["out.log_b"], atol=1e-6)
+
+
+@pytest.mark.parametrize("iters, expected", [(3, "out.log_otp_iters3")])
+def test_raw_solver(salad, iters, expected):
+    ours = log_sinkhorn(salad["out.log_a"], salad["out.log_b"], salad["out.S_aug"], num_iters=iters)
+    np.testing.assert_allclose(ours, salad[expected], atol=BOUND, rtol=0)
+
+
+@pytest.mark.parametrize("iters, expected", [(3, "out.log_P"), (20, "out.log_P_iters20")])
+def test_matching_probs(salad, iters, expected):
+    ours = matching_log_probs(salad["out.scores"], salad["param.dust_bin"], num_iters=iters)
+    np.testing.assert_allclose(ours, salad[expected], atol=BOUND, rtol=0)
+
+
+def test_assignment_probabilities(salad):
+    ours = np.exp(matching_log_probs(salad["out.scores"], salad["param.dust_bin"])[:, :-1])
+    np.testing.assert_allclose(ours, salad["out.assign_probs"], atol=BOUND, rtol=0)
+
+
+def test_columns_are_exact_and_rows_converge(salad):
+    log_a, log_b = dustbin_marginals(8, 20)
+    scores = salad["out.S_aug"]
+    row_errors = []
+    for iters in (1, 3, 20, 100):
+        plan = np.exp(np.asarray(log_sinkhorn(np.broadcast_to(log_a, (3, 9)), np.broadcast_to(log_b, (3, 20)),
+                                              scores, num_iters=iters), np.float64))
+        np.testing.assert_allclose(plan.sum(axis=1), np.exp(np.broadcast_to(log_b, (3, 20))), rtol=1e-5)
+        row_errors.append(np.abs(plan.sum(axis=2) - np.exp(log_a)).max())
+    assert row_errors[0] > row_errors[1] > row_errors[2] >= 0 and row_errors[3] < 1e-6
+
+
+def test_extreme_scores_stay_finite_and_differentiable():
+    scores = np.random.default_rng(0).normal(size=(2, 8, 20)).astype(np.float32) * 1e4
+    value, grad = jax.value_and_grad(lambda s: matching_log_probs(s, 1.0).max())(scores)
+    assert np.isfinite(value) and np.isfinite(grad).all()
+
+
+def test_too_few_tokens_is_an_error():
+    with pytest.raises(ValueError, match="more tokens than clusters"):
+        matching_log_probs(np.zeros((1, 8, 8), np.float32), 1.0)
+
+
+@pytest.mark.parametrize("suffix", ["", "_positive"])
+def test_gem(fixtures_dir, suffix):
+    data = load_file(fixtures_dir / "gem_tiny.safetensors")
+    x = data[f"input.x{suffix}"]  # (B, C, H, W): pool over the H*W positions
+    tokens = x.reshape(x.shape[0], x.shape[1], -1).transpose(0, 2, 1)
+    ours = l2_normalize(gem(tokens, data["param.p"][0], axis=1))
+    np.testing.assert_allclose(ours, data[f"out.descriptor{suffix}"], atol=1e-6, rtol=0)
