@@ -1,0 +1,97 @@
+"""UniPR-3D's descriptor heads: GeM token pooling and SALAD-style optimal-transport patch aggregation.
+
+Submodule and parameter names follow the PyTorch `SaladHead` (`patch_score/0`, `register_token_pooling/gem/p`, ...)
+so checkpoint keys map one to one. Heads always compute in float32.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from unipr3d_jax.optimal_transport import gem, l2_normalize, matching_log_probs
+
+
+class TwoLayerMLP(nn.Module):
+    """Linear, dropout, ReLU, Linear; children named "0" and "3" after the PyTorch Sequential's indices."""
+
+    hidden_dim: int
+    out_dim: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool = True):
+        x = nn.Dense(self.hidden_dim, name="0")(x.astype(jnp.float32))
+        x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
+        return nn.Dense(self.out_dim, name="3")(nn.relu(x))
+
+
+class GeM(nn.Module):
+    eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x, axis: int):
+        p = self.param("p", nn.initializers.constant(3.0), (1,))
+        return gem(x, p[0], self.eps, axis=axis)
+
+
+class TokenPooling(nn.Module):
+    """(B, N, C) tokens to one unit vector per sequence: MLP, L2, GeM over the N tokens, MLP, L2."""
+
+    hidden_dim: int = 1024
+    mid_dim: int = 512
+    post_hidden_dim: int = 512
+    out_dim: int = 256
+    dropout: float = 0.3
+
+    @nn.compact
+    def __call__(self, tokens, deterministic: bool = True):
+        x = TwoLayerMLP(self.hidden_dim, self.mid_dim, self.dropout, name="pre_proj")(tokens, deterministic)
+        x = GeM(name="gem")(l2_normalize(x), axis=1)
+        x = TwoLayerMLP(self.post_hidden_dim, self.out_dim, self.dropout, name="post_proj")(x, deterministic)
+        return l2_normalize(x)
+
+
+class SaladHead(nn.Module):
+    """Tokens (B, S, 1 + R + P, C) of one sequence each to [patch OT | first-token pooled | register pooled].
+
+    The first token (DINOv2's class token) is pooled only when `use_first_token` (the 2D head); the 3D head drops
+    it (VGGT's camera token). Registers and patches of all S frames are pooled and clustered together.
+    """
+
+    patch_start_idx: int = 5
+    use_first_token: bool = False
+    num_clusters: int = 64
+    cluster_dim: int = 128
+    hidden_dim: int = 512
+    token_hidden_dim: int = 1024
+    token_mid_dim: int = 512
+    token_post_hidden_dim: int = 512
+    token_dim: int = 256
+    dropout: float = 0.3
+    sinkhorn_iters: int = 3
+
+    @nn.compact
+    def __call__(self, tokens, deterministic: bool = True):
+        batch, frames, _, width = tokens.shape
+        tokens = tokens.astype(jnp.float32)
+        patches = tokens[:, :, self.patch_start_idx:].reshape(batch, -1, width)  # token index s * P + p
+        registers = tokens[:, :, 1:self.patch_start_idx].reshape(batch, -1, width)
+        parts = [self._patch_transport(patches, deterministic)]
+        pooling = dict(hidden_dim=self.token_hidden_dim, mid_dim=self.token_mid_dim,
+                       post_hidden_dim=self.token_post_hidden_dim, out_dim=self.token_dim, dropout=self.dropout)
+        if self.use_first_token:
+            parts.append(TokenPooling(**pooling, name="camera_token_pooling")(tokens[:, :, 0], deterministic))
+        parts.append(TokenPooling(**pooling, name="register_token_pooling")(registers, deterministic))
+        return jnp.concatenate(parts, axis=-1)
+
+    def _patch_transport(self, patches, deterministic):
+        features = TwoLayerMLP(self.hidden_dim, self.cluster_dim, self.dropout, name="patch_cluster_features")(
+            patches, deterministic)  # (B, n, l)
+        scores = TwoLayerMLP(self.hidden_dim, self.num_clusters, self.dropout, name="patch_score")(
+            patches, deterministic)  # (B, n, m)
+        dust_bin = self.param("dust_bin", nn.initializers.constant(1.0), ())
+        log_p = matching_log_probs(scores.transpose(0, 2, 1), dust_bin, self.sinkhorn_iters)
+        assignment = jnp.exp(log_p[:, :-1])  # drop the dustbin row: (B, m, n)
+        aggregated = l2_normalize(jnp.einsum("bnl,bmn->blm", features, assignment), axis=1)
+        return aggregated.reshape(aggregated.shape[0], -1)  # feature-major: index feature * m + cluster
