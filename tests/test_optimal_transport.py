@@ -68,3 +68,30 @@ def test_gem(fixtures_dir, suffix):
     tokens = x.reshape(x.shape[0], x.shape[1], -1).transpose(0, 2, 1)
     ours = l2_normalize(gem(tokens, data["param.p"][0], axis=1))
     np.testing.assert_allclose(ours, data[f"out.descriptor{suffix}"], atol=1e-6, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def heads_golden(fixtures_dir):
+    return load_file(fixtures_dir / "unipr3d_heads.safetensors")
+
+
+@pytest.mark.parametrize("case", ["ot_n_gg_m", "ot_b1", "ot_n_eq_m_plus_1", "ot_real_m64"])
+def test_unipr3d_sinkhorn_cases_with_gradients(heads_golden, case):
+    g = {k[len(case) + 1:]: v for k, v in heads_golden.items() if k.startswith(case + ".")}
+
+    def weighted(scores, dust_bin):
+        return (matching_log_probs(scores, dust_bin) * g["grad_weights"]).sum()
+
+    np.testing.assert_allclose(matching_log_probs(g["scores"], g["dust_bin"]), g["log_P"], atol=BOUND, rtol=0)
+    grad_scores, grad_dust_bin = jax.grad(weighted, argnums=(0, 1))(g["scores"], g["dust_bin"])
+    np.testing.assert_allclose(grad_scores, g["grad_scores"], atol=BOUND, rtol=0)
+    # The dust_bin gradient is a sum of many cancelling terms (its exact value is near zero): both float32 results
+    # carry rounding proportional to the total weight magnitude, not to the tiny result.
+    cancellation = 1e-7 * np.abs(g["grad_weights"]).sum()
+    np.testing.assert_allclose(grad_dust_bin, g["grad_dust_bin"], atol=max(BOUND, cancellation), rtol=0)
+
+
+@pytest.mark.parametrize("iters, reg, expected", [(3, 1.0, "out_iters3_reg1"), (20, 0.5, "out_iters20_reg0.5")])
+def test_unipr3d_raw_solver(heads_golden, iters, reg, expected):
+    ours = log_sinkhorn(heads_golden["otp.log_a"], heads_golden["otp.log_b"], heads_golden["otp.M"], iters, reg)
+    np.testing.assert_allclose(ours, heads_golden[f"otp.{expected}"], atol=BOUND, rtol=0)
