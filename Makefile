@@ -18,8 +18,9 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 bench: $(VENV)/.installed
+	$(PY) benchmarks/backbone.py --size tiny --resolution 70x98 --frames 3 --batch 2 --repeats 10
 	$(PY) benchmarks/backbone.py --size tiny
-	$(PY) benchmarks/backbone.py --size base
+	$(PY) benchmarks/backbone.py --size base --resolution 196x252 --frames 2 --repeats 3
 
 clean:
 	rm -rf $(VENV) runs
