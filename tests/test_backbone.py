@@ -93,9 +93,9 @@ def test_random_init_matches_config_and_converter_tree():
 
     config = preset("tiny", depth=3)
     model, variables = init_backbone(config, jax.random.key(0))
-    shapes = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables["params"]).items()}
+    shapes = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables).items()}
     assert shapes == target_shapes(config)
-    assert shapes[("frame_blocks_2", "mlp", "fc1", "kernel")] == (64, 256)
+    assert shapes[("params", "frame_blocks_2", "mlp", "fc1", "kernel")] == (64, 256)
     out = model.apply(variables, _images(1, 2))
     assert out["layers"].shape == (1, 1, 2, 5 + 6, 128)
     assert np.isfinite(out["layers"]).all()

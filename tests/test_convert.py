@@ -66,6 +66,7 @@ def test_report_and_config(converted, tiny_tensors):
     assert dropped["keys"] == ["aggregator.patch_embed.mask_token"], reason
     assert report["mapped_parameters"] + 64 == 427456
     config = json.loads((converted / "from_safetensors" / "config.json").read_text())
+    assert config["model"] == "vggt" and report["model"] == "vggt"
     assert (config["embed_dim"], config["depth"], config["num_heads"], config["dino_depth"]) == (64, 2, 4, 2)
 
 

@@ -1,6 +1,7 @@
 """Sinkhorn and GeM against SALAD's PyTorch outputs (tests/fixtures/salad_tiny.*, gem_tiny.*)."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
@@ -16,9 +17,9 @@ def salad(fixtures_dir):
 
 
 def test_marginals(salad):
-    log_a, log_b = dustbin_marginals(8, 20)
-    np.testing.assert_allclose(np.broadcast_to(log_a, (3, 9)), salad["out.log_a"], atol=1e-6)
-    np.testing.assert_allclose(np.broadcast_to(log_b, (3, 20)), salad["out.log_b"], atol=1e-6)
+    log_a, log_b = dustbin_marginals(8, np.full(3, 20), 20)
+    np.testing.assert_allclose(log_a, salad["out.log_a"], atol=1e-6)
+    np.testing.assert_allclose(log_b, salad["out.log_b"], atol=1e-6)
 
 
 @pytest.mark.parametrize("iters, expected", [(3, "out.log_otp_iters3")])
@@ -39,13 +40,12 @@ def test_assignment_probabilities(salad):
 
 
 def test_columns_are_exact_and_rows_converge(salad):
-    log_a, log_b = dustbin_marginals(8, 20)
+    log_a, log_b = dustbin_marginals(8, np.full(3, 20), 20)
     scores = salad["out.S_aug"]
     row_errors = []
     for iters in (1, 3, 20, 100):
-        plan = np.exp(np.asarray(log_sinkhorn(np.broadcast_to(log_a, (3, 9)), np.broadcast_to(log_b, (3, 20)),
-                                              scores, num_iters=iters), np.float64))
-        np.testing.assert_allclose(plan.sum(axis=1), np.exp(np.broadcast_to(log_b, (3, 20))), rtol=1e-5)
+        plan = np.exp(np.asarray(log_sinkhorn(log_a, log_b, scores, num_iters=iters), np.float64))
+        np.testing.assert_allclose(plan.sum(axis=1), np.exp(log_b), rtol=1e-5)
         row_errors.append(np.abs(plan.sum(axis=2) - np.exp(log_a)).max())
     assert row_errors[0] > row_errors[1] > row_errors[2] >= 0 and row_errors[3] < 1e-6
 
@@ -95,3 +95,25 @@ def test_unipr3d_sinkhorn_cases_with_gradients(heads_golden, case):
 def test_unipr3d_raw_solver(heads_golden, iters, reg, expected):
     ours = log_sinkhorn(heads_golden["otp.log_a"], heads_golden["otp.log_b"], heads_golden["otp.M"], iters, reg)
     np.testing.assert_allclose(ours, heads_golden[f"otp.{expected}"], atol=BOUND, rtol=0)
+
+
+@pytest.mark.parametrize("valid", [9, 13, 19])
+def test_masked_tokens_give_the_problem_of_the_real_tokens_alone(salad, valid):
+    scores, dust_bin = salad["out.scores"], salad["param.dust_bin"]
+    order = np.random.default_rng(valid).permutation(20)  # real tokens need not be contiguous
+    mask = np.zeros((3, 20), bool)
+    mask[:, order[:valid]] = True
+    padded = matching_log_probs(np.where(mask[:, None], scores, 1e3), dust_bin, token_mask=mask)
+    alone = matching_log_probs(scores[:, :, np.sort(order[:valid])], dust_bin)
+    np.testing.assert_allclose(np.asarray(padded)[:, :, np.sort(order[:valid])], alone, atol=1e-6, rtol=0)
+    assert np.exp(np.asarray(padded)[:, :, ~mask[0]]).max() == 0.0
+    grad = jax.grad(lambda s: jnp.exp(matching_log_probs(s, dust_bin, token_mask=mask)).sum())(scores)
+    assert np.isfinite(grad).all() and np.abs(grad[:, :, ~mask[0]]).max() == 0.0
+
+
+def test_masked_gem_is_the_gem_of_the_selected_tokens():
+    x = np.random.default_rng(1).uniform(size=(2, 6, 5)).astype(np.float32)
+    mask = np.array([[1, 1, 0, 1, 0, 0], [1, 1, 1, 1, 1, 1]], bool)
+    ours = gem(x, 3.0, axis=1, mask=mask[:, :, None])
+    np.testing.assert_allclose(ours[0], gem(x[0, mask[0]], 3.0, axis=0), atol=1e-7)
+    np.testing.assert_allclose(ours[1], gem(x[1], 3.0, axis=0), atol=1e-7)

@@ -12,6 +12,7 @@ from unipr3d_jax.config import BackboneConfig
 from unipr3d_jax.dinov2 import DinoV2
 from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch
 from unipr3d_jax.layers import Block
+from unipr3d_jax.lora import lora_is_active
 
 AGGREGATOR_NORM_EPS = 1e-5  # PyTorch's LayerNorm default, used by every aggregator block
 AGGREGATOR_LAYER_SCALE_INIT = 0.01
@@ -52,18 +53,20 @@ class VGGTBackbone(nn.Module):
     frame-block output and the following global-block output, and `patch_start_idx` (1 + R).
 
     `frame_mask` (B, S), True for real frames, removes padded frames from every global attention; frame 0 of each
-    sequence is the anchor and must be real.
+    sequence is the anchor and must be real. With `config.lora_rank` > 0 the aggregator's adapters run whenever the
+    variables hold the "lora" collection; `deterministic=False` enables their dropout (rng "dropout").
     """
 
     config: BackboneConfig
 
     @nn.compact
-    def __call__(self, images, frame_mask=None, return_layers=None):
+    def __call__(self, images, frame_mask=None, return_layers=None, deterministic: bool = True):
         c = self.config
         check_image_batch(images, c.patch_size)
         batch, frames, height, width, _ = images.shape
         layers_to_return = resolve_layers(return_layers, c.depth)
         key_mask = self._global_key_mask(frame_mask, batch, frames, height, width)
+        lora = c.lora if lora_is_active(self, c.lora_rank) else None
 
         x = (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
         dino = DinoV2(c, name="patch_embed")(x.reshape(batch * frames, height, width, 3))
@@ -80,11 +83,12 @@ class VGGTBackbone(nn.Module):
 
         outputs = {}
         for i in range(max(layers_to_return) + 1):
-            frame_out = self._block(f"frame_blocks_{i}")(
-                tokens.reshape(batch * frames, tokens_per_frame, c.embed_dim), positions)
+            frame_out = self._block(f"frame_blocks_{i}", lora)(
+                tokens.reshape(batch * frames, tokens_per_frame, c.embed_dim), positions, None, deterministic)
             frame_out = frame_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
-            global_out = self._block(f"global_blocks_{i}")(
-                frame_out.reshape(batch, frames * tokens_per_frame, c.embed_dim), sequence_positions, key_mask)
+            global_out = self._block(f"global_blocks_{i}", lora)(
+                frame_out.reshape(batch, frames * tokens_per_frame, c.embed_dim), sequence_positions, key_mask,
+                deterministic)
             tokens = global_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
             if i in layers_to_return:
                 outputs[i] = jnp.concatenate([frame_out, tokens], axis=-1)
@@ -97,11 +101,11 @@ class VGGTBackbone(nn.Module):
             "patch_start_idx": c.patch_start_idx,
         }
 
-    def _block(self, name: str) -> Block:
+    def _block(self, name: str, lora) -> Block:
         c = self.config
         return Block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
                      layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
-                     name=name)
+                     lora=lora, name=name)
 
     def _global_key_mask(self, frame_mask, batch, frames, height, width):
         if frame_mask is None:

@@ -22,18 +22,31 @@ class TensorSource:
     """Named tensors of one checkpoint file: shapes are known up front, values are read on demand.
 
     The file stays memory-mapped until `close()` (or the end of a `with` block), which releases its pages.
+    `metadata` holds a checkpoint's plain-data entries beside the tensors (a Lightning checkpoint's
+    `hyper_parameters`, safetensors' header metadata).
     """
 
     def __init__(self, path: Path, fmt: str, shapes: dict[str, tuple[int, ...]], dtypes: dict[str, str], opened,
-                 getter):
+                 getter, metadata: dict | None = None):
         self.path, self.format, self.shapes, self.dtypes = path, fmt, shapes, dtypes
+        self.metadata = metadata or {}
         self._opened, self._getter = opened, getter
+        self._stored_key = {k: k for k in shapes}
 
     def get(self, key: str) -> np.ndarray:
         """The tensor as a float32 numpy array that owns its memory (never a view of the file's memory map)."""
         if self._opened is None:
             raise CheckpointError(f"{self.path}: read after close()")
-        return self._getter(self._opened, key)
+        return self._getter(self._opened, self._stored_key[key])
+
+    def strip_common_prefix(self, prefix: str) -> bool:
+        """Drops `prefix` from every key if every key has it (Lightning stores the model under "model.")."""
+        if not self.shapes or not all(k.startswith(prefix) for k in self.shapes):
+            return False
+        self._stored_key = {k.removeprefix(prefix): stored for k, stored in self._stored_key.items()}
+        self.shapes = {k.removeprefix(prefix): v for k, v in self.shapes.items()}
+        self.dtypes = {k.removeprefix(prefix): v for k, v in self.dtypes.items()}
+        return True
 
     def close(self) -> None:
         self._opened = None
@@ -74,7 +87,7 @@ def _open_safetensors(path: Path) -> TensorSource:
             raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a float32 checkpoint")
         return np.asarray(opened.get_tensor(key), dtype=np.float32)
 
-    return TensorSource(path, "safetensors", shapes, dtypes, handle, get)
+    return TensorSource(path, "safetensors", shapes, dtypes, handle, get, handle.metadata())
 
 
 def _open_torch(path: Path) -> TensorSource:
@@ -92,7 +105,7 @@ def _open_torch(path: Path) -> TensorSource:
             f"environment. ({str(error).splitlines()[0]})") from error
     except RuntimeError as error:
         raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({error})") from error
-    state = _unwrap(obj, path)
+    state, metadata = _unwrap(obj, path)
     shapes = {k: tuple(t.shape) for k, t in state.items()}
     dtypes = {k: str(t.dtype).removeprefix("torch.") for k, t in state.items()}
 
@@ -103,17 +116,21 @@ def _open_torch(path: Path) -> TensorSource:
         # A copy: a view would keep the whole memory-mapped file alive inside the converted (aliasing) jax array.
         return tensor.detach().float().numpy().copy()
 
-    return TensorSource(path, "torch", shapes, dtypes, state, get)
+    return TensorSource(path, "torch", shapes, dtypes, state, get, metadata)
 
 
-def _unwrap(obj, path: Path) -> dict:
+def _unwrap(obj, path: Path) -> tuple[dict, dict]:
+    """(state dict, the wrapper's other entries): the latter are already plain data, since weights_only
+    unpickling builds nothing else."""
     import torch
 
+    metadata = {}
     for _ in range(2):
         if isinstance(obj, dict) and not any(isinstance(v, torch.Tensor) for v in obj.values()):
             wrapper = next((k for k in WRAPPER_KEYS if isinstance(obj.get(k), dict)), None)
             if wrapper is None:
                 break
+            metadata.update({k: v for k, v in obj.items() if k != wrapper})
             obj = obj[wrapper]
     if not isinstance(obj, dict) or not obj:
         raise CheckpointError(f"{path}: expected a state dict of tensors (possibly under {WRAPPER_KEYS}), "
@@ -121,5 +138,5 @@ def _unwrap(obj, path: Path) -> dict:
     not_tensors = sorted(k for k, v in obj.items() if not isinstance(v, torch.Tensor))
     if not_tensors:
         raise CheckpointError(f"{path}: state dict entries that are not tensors: {not_tensors[:10]}")
-    return obj
+    return obj, metadata
 

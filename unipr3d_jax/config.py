@@ -1,4 +1,4 @@
-"""Backbone sizes. One dataclass builds VGGT-1B and the tiny test models alike."""
+"""Model sizes. One set of dataclasses builds VGGT-1B, the full UniPR-3D model and the tiny test models alike."""
 
 from __future__ import annotations
 
@@ -6,7 +6,29 @@ import dataclasses
 import json
 from typing import Any
 
+from unipr3d_jax.lora import LoRASettings
+
 ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn")
+
+
+def _replace(self, **changes: Any):
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+    if unknown:
+        raise TypeError(f"unknown {type(self).__name__} field(s) {unknown}; known: "
+                        f"{[f.name for f in dataclasses.fields(self)]}")
+    return dataclasses.replace(self, **changes)
+
+
+def _to_json(self) -> str:
+    return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+
+def _from_dict(cls, values: dict[str, Any], source: str = "config"):
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"{source}: unknown {cls.__name__} key(s) {unknown}; known: {sorted(known)}")
+    return cls(**values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +49,10 @@ class BackboneConfig:
     pos_embed_grid: int = 37  # DINOv2's learned position grid is pos_embed_grid x pos_embed_grid
     rope_frequency: float = 100.0
     attention_implementation: str | None = None  # None lets JAX choose; "xla" or "cudnn" force one
+    # Adapters on qkv, proj, fc1 and fc2 of every aggregator block (never DINOv2); rank 0 means none.
+    lora_rank: int = 0
+    lora_alpha: float = 16.0
+    lora_dropout: float = 0.1
 
     def __post_init__(self):
         for name in ("embed_dim", "depth", "num_heads", "dino_depth", "dino_num_heads", "patch_size",
@@ -42,6 +68,10 @@ class BackboneConfig:
             raise ValueError(
                 f"2D RoPE needs head_dim divisible by 4; embed_dim={self.embed_dim} / num_heads={self.num_heads} "
                 f"gives {self.embed_dim // self.num_heads}")
+        if not isinstance(self.lora_rank, int) or self.lora_rank < 0:
+            raise ValueError(f"BackboneConfig.lora_rank must be a non-negative integer, got {self.lora_rank!r}")
+        if not 0.0 <= self.lora_dropout < 1.0:
+            raise ValueError(f"BackboneConfig.lora_dropout must be in [0, 1), got {self.lora_dropout!r}")
         if self.attention_implementation not in ATTENTION_IMPLEMENTATIONS:
             raise ValueError(f"BackboneConfig.attention_implementation must be one of {ATTENTION_IMPLEMENTATIONS}, "
                              f"got {self.attention_implementation!r}")
@@ -59,23 +89,13 @@ class BackboneConfig:
         """Index of the first patch token in each frame: after the camera token and the register tokens."""
         return 1 + self.num_register_tokens
 
-    def replace(self, **changes: Any) -> "BackboneConfig":
-        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
-        if unknown:
-            raise TypeError(f"unknown BackboneConfig field(s) {unknown}; known: "
-                            f"{[f.name for f in dataclasses.fields(self)]}")
-        return dataclasses.replace(self, **changes)
+    @property
+    def lora(self) -> LoRASettings | None:
+        return LoRASettings(self.lora_rank, self.lora_alpha, self.lora_dropout) if self.lora_rank else None
 
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any], source: str = "config") -> "BackboneConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"{source}: unknown backbone config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
+    replace = _replace
+    to_json = _to_json
+    from_dict = classmethod(_from_dict)
 
 
 PRESETS: dict[str, BackboneConfig] = {
@@ -90,3 +110,54 @@ def preset(name: str, **overrides: Any) -> BackboneConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown backbone size {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name].replace(**overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadConfig:
+    """Sizes of one UniPR-3D descriptor head (both heads share them). Defaults are the released model's."""
+
+    num_clusters: int = 64
+    cluster_dim: int = 128
+    hidden_dim: int = 512  # the 1x1-conv MLPs' hidden width (score and feature MLPs)
+    token_hidden_dim: int = 1024  # token pooling: C -> token_hidden_dim -> token_mid_dim, GeM,
+    token_mid_dim: int = 512  # then -> token_post_hidden_dim -> token_dim
+    token_post_hidden_dim: int = 512
+    token_dim: int = 256
+    dropout: float = 0.3
+    sinkhorn_iters: int = 3
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name != "dropout" and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"HeadConfig.{f.name} must be a positive integer, got {value!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"HeadConfig.dropout must be in [0, 1), got {self.dropout!r}")
+
+    replace = _replace
+    from_dict = classmethod(_from_dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class UniPR3DConfig:
+    """The whole place-recognition model: a VGGT backbone, a 3D head on its last layer, a 2D head on DINOv2."""
+
+    backbone: BackboneConfig = dataclasses.field(default_factory=lambda: BackboneConfig(lora_rank=8))
+    heads: HeadConfig = dataclasses.field(default_factory=HeadConfig)
+
+    @property
+    def descriptor_dim(self) -> int:
+        h = self.heads
+        return 2 * h.num_clusters * h.cluster_dim + 3 * h.token_dim
+
+    def to_json(self) -> str:
+        return json.dumps({"model": "unipr3d", **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> "UniPR3DConfig":
+        values = dict(values)
+        if values.pop("model", "unipr3d") != "unipr3d" or set(values) != {"backbone", "heads"}:
+            raise ValueError(f"{source}: expected a UniPR-3D config with keys model='unipr3d', backbone, heads; "
+                             f"got keys {sorted(values)}")
+        return cls(BackboneConfig.from_dict(values["backbone"], source),
+                   HeadConfig.from_dict(values["heads"], source))

@@ -1,10 +1,12 @@
-"""Convert an upstream PyTorch VGGT checkpoint into a Flax parameter tree and an Orbax checkpoint.
+"""Convert a PyTorch VGGT or UniPR-3D checkpoint into Flax variables and an Orbax checkpoint.
 
     python -m unipr3d_jax.convert model.safetensors converted/vggt_1b
+    python -m unipr3d_jax.convert unipr3d_multiframe.ckpt converted/unipr3d
 
-Strict both ways: every source tensor is mapped or on the list of intentionally dropped tensors, every Flax leaf is
-filled exactly once, and every shape must match. The output directory holds `params/` (Orbax), `config.json` and
-`conversion_report.json`, and appears atomically.
+The kind is recognised from the keys: UniPR-3D checkpoints (plain state dicts or Lightning `.ckpt` files whose keys
+carry a "model." prefix) have descriptor heads. Strict both ways: every source tensor is mapped or on the list of
+intentionally dropped tensors, every Flax leaf is filled exactly once, and every shape must match. The output
+directory holds `variables/` (Orbax), `config.json` and `conversion_report.json`, and appears atomically.
 """
 
 from __future__ import annotations
@@ -27,9 +29,14 @@ from flax import traverse_util
 
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.checkpoint_io import CheckpointError, TensorSource, open_checkpoint
-from unipr3d_jax.config import BackboneConfig
+from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig
+from unipr3d_jax.lora import LORA_COLLECTION
+from unipr3d_jax.model import UniPR3D, init_unipr3d
 
 SOURCE_PREFIX = "aggregator."
+LIGHTNING_PREFIX = "model."
+HEAD_PREFIXES = ("geo_salad_head.", "dino_salad_head.")
+STORED_LORA_CHOICES = ("apply", "ignore")
 # Parts of the VGGT checkpoint that place recognition does not use, dropped on purpose and listed in the report.
 DROPPED_PREFIXES = {
     "camera_head.": "camera-pose head",
@@ -39,44 +46,65 @@ DROPPED_PREFIXES = {
 }
 DROPPED_KEYS = {"aggregator.patch_embed.mask_token": "masked-token training only; unused at inference"}
 _NUMBERED = re.compile(r"^(blocks|frame_blocks|global_blocks)_(\d+)$")
-PARAMS_DIR, CONFIG_FILE, REPORT_FILE = "params", "config.json", "conversion_report.json"
+_POINTWISE_CONVS = ("patch_cluster_features", "patch_score")  # 1x1 convs in PyTorch, Dense layers here
+VARIABLES_DIR, CONFIG_FILE, REPORT_FILE = "variables", "config.json", "conversion_report.json"
 
 
 class ConversionError(ValueError):
     """The source does not correspond one-to-one to the Flax tree."""
 
 
-def torch_key(flax_path: tuple[str, ...]) -> str:
-    """('frame_blocks_3', 'attn', 'qkv', 'kernel') -> 'aggregator.frame_blocks.3.attn.qkv.weight'."""
-    parts = [_NUMBERED.sub(r"\1.\2", p) for p in flax_path[:-1]]
-    leaf = flax_path[-1]
+def torch_key(variable_path: tuple[str, ...], root: str = "") -> str:
+    """('params', 'frame_blocks_3', 'attn', 'qkv', 'kernel') -> root + 'frame_blocks.3.attn.qkv.weight'.
+
+    The first element is the variable collection ("params" or "lora"), which PyTorch keys do not name.
+    """
+    parts = [_NUMBERED.sub(r"\1.\2", p) for p in variable_path[1:-1]]
+    leaf = variable_path[-1]
     parts.append("weight" if leaf in ("kernel", "scale") else leaf)
-    return SOURCE_PREFIX + ".".join(parts)
+    return root + ".".join(parts)
 
 
-def to_flax_layout(leaf_name: str, array: np.ndarray) -> np.ndarray:
-    """Linear (out, in) -> (in, out); conv OIHW -> HWIO; everything else unchanged."""
-    if leaf_name == "kernel" and array.ndim == 2:
+def _is_pointwise_conv(variable_path) -> bool:
+    return len(variable_path) >= 3 and variable_path[-3] in _POINTWISE_CONVS
+
+
+def to_flax_layout(variable_path: tuple[str, ...], array: np.ndarray) -> np.ndarray:
+    """Linear (out, in) and 1x1 conv (out, in, 1, 1) -> (in, out); conv OIHW -> HWIO; LoRA A (r, in) -> (in, r)
+    and B (out, r) -> (r, out); everything else unchanged."""
+    leaf = variable_path[-1]
+    if leaf == "kernel" and _is_pointwise_conv(variable_path):
+        return np.ascontiguousarray(array.reshape(array.shape[:2]).T)
+    if leaf in ("kernel", "lora_A", "lora_B") and array.ndim == 2:
         return np.ascontiguousarray(array.T)
-    if leaf_name == "kernel" and array.ndim == 4:
+    if leaf == "kernel" and array.ndim == 4:
         return np.ascontiguousarray(array.transpose(2, 3, 1, 0))
     return array
 
 
-def source_shape(leaf_name: str, flax_shape: tuple[int, ...]) -> tuple[int, ...]:
+def source_shape(variable_path: tuple[str, ...], flax_shape: tuple[int, ...]) -> tuple[int, ...]:
     """The PyTorch shape that maps onto a Flax leaf of this shape."""
-    if leaf_name == "kernel" and len(flax_shape) == 2:
-        return flax_shape[::-1]
-    if leaf_name == "kernel" and len(flax_shape) == 4:
+    leaf = variable_path[-1]
+    if leaf == "kernel" and _is_pointwise_conv(variable_path):
+        return tuple(flax_shape[::-1]) + (1, 1)
+    if leaf in ("kernel", "lora_A", "lora_B") and len(flax_shape) == 2:
+        return tuple(flax_shape[::-1])
+    if leaf == "kernel" and len(flax_shape) == 4:
         h, w, i, o = flax_shape
         return (o, i, h, w)
     return tuple(flax_shape)
 
 
-def dropped_reason(key: str) -> str | None:
+def dropped_reason(key: str, extra: dict[str, str] | None = None) -> str | None:
+    if extra and key in extra:
+        return extra[key]
     if key in DROPPED_KEYS:
         return DROPPED_KEYS[key]
     return next((why for prefix, why in DROPPED_PREFIXES.items() if key.startswith(prefix)), None)
+
+
+def is_unipr3d(shapes) -> bool:
+    return any(k.startswith(HEAD_PREFIXES) for k in shapes)
 
 
 def infer_config(shapes: dict[str, tuple[int, ...]], num_heads: int | None = None,
@@ -124,19 +152,67 @@ def infer_config(shapes: dict[str, tuple[int, ...]], num_heads: int | None = Non
     return BackboneConfig(**values).replace(**overrides), notes
 
 
-def target_shapes(config: BackboneConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
-    """Every Flax parameter leaf of this config with its shape, without allocating anything."""
-    model = VGGTBackbone(config)
-    p = config.patch_size
-    images = jax.ShapeDtypeStruct((1, 2, p, p, 3), jnp.float32)
-    abstract = jax.eval_shape(model.init, jax.random.key(0), images)["params"]
+def infer_unipr3d_config(shapes: dict[str, tuple[int, ...]], hyper_parameters: dict | None = None,
+                         stored_lora: str = "apply", lora_alpha: float | None = None,
+                         **backbone_overrides) -> tuple[UniPR3DConfig, list[str]]:
+    """Backbone and head sizes from the shapes; the LoRA rank from lora_A, its alpha from the Lightning
+    hyper-parameters, `lora_alpha`, or else the released models' alpha = 2 * rank."""
+    if stored_lora not in STORED_LORA_CHOICES:
+        raise ValueError(f"stored_lora must be one of {STORED_LORA_CHOICES}, got {stored_lora!r}")
+    backbone, notes = infer_config(shapes, **backbone_overrides)
+    ranks = {shape[0] for key, shape in shapes.items() if key.endswith(".lora_A")}
+    if len(ranks) > 1:
+        raise ConversionError(f"LoRA adapters of different ranks {sorted(ranks)}; one rank is supported")
+    rank = ranks.pop() if ranks and stored_lora == "apply" else 0
+    if rank:
+        stored_alpha = (hyper_parameters or {}).get("lora_alpha")
+        if lora_alpha is None and stored_alpha is None:
+            lora_alpha = 2.0 * rank
+            notes.append(f"lora_alpha={lora_alpha:g}: not stored in a plain state dict; assumed the released "
+                         "scaling alpha / rank = 2; override with --lora-alpha")
+        elif lora_alpha is None:
+            lora_alpha = float(stored_alpha)
+            notes.append(f"lora_alpha={lora_alpha:g}: from the checkpoint's hyper_parameters")
+        backbone = backbone.replace(lora_rank=rank, lora_alpha=float(lora_alpha))
+    heads = HeadConfig(**_head_sizes(shapes, "geo_salad_head."))
+    if _head_sizes(shapes, "dino_salad_head.") != _head_sizes(shapes, "geo_salad_head."):
+        raise ConversionError("the geo and dino heads have different sizes; both must share one HeadConfig")
+    notes.append(f"heads: dropout {heads.dropout} and {heads.sinkhorn_iters} Sinkhorn iterations are not stored; "
+                 "the released values")
+    return UniPR3DConfig(backbone, heads), notes
+
+
+def _head_sizes(shapes, prefix: str) -> dict[str, int]:
+    def out_width(key: str) -> int:
+        if prefix + key not in shapes:
+            raise ConversionError(f"cannot infer the head sizes: source tensor {prefix + key!r} is missing")
+        return shapes[prefix + key][0]
+
+    pooling = "register_token_pooling."
+    return dict(num_clusters=out_width("patch_score.3.weight"), cluster_dim=out_width("patch_cluster_features.3.weight"),
+                hidden_dim=out_width("patch_score.0.weight"), token_hidden_dim=out_width(pooling + "pre_proj.0.weight"),
+                token_mid_dim=out_width(pooling + "pre_proj.3.weight"),
+                token_post_hidden_dim=out_width(pooling + "post_proj.0.weight"),
+                token_dim=out_width(pooling + "post_proj.3.weight"))
+
+
+def target_shapes(config: BackboneConfig | UniPR3DConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
+    """Every Flax variable leaf (collection first) of this config with its shape, without allocating anything."""
+    if isinstance(config, UniPR3DConfig):
+        abstract = jax.eval_shape(lambda key: init_unipr3d(config, key)[1], jax.random.key(0))
+    else:
+        p = config.patch_size
+        images = jax.ShapeDtypeStruct((1, 2, p, p, 3), jnp.float32)
+        abstract = jax.eval_shape(VGGTBackbone(config).init, jax.random.key(0), images)
     return {path: tuple(leaf.shape) for path, leaf in traverse_util.flatten_dict(abstract).items()}
 
 
-def plan_conversion(shapes: dict[str, tuple[int, ...]], config: BackboneConfig):
+def plan_conversion(shapes: dict[str, tuple[int, ...]], config: BackboneConfig | UniPR3DConfig,
+                    extra_dropped: dict[str, str] | None = None):
     """Pairs each Flax leaf with its source key; raises listing every unmapped, missing or misshapen tensor."""
     targets = target_shapes(config)
-    plan = {path: torch_key(path) for path in targets}
+    root = "" if isinstance(config, UniPR3DConfig) else SOURCE_PREFIX
+    plan = {path: torch_key(path, root) for path in targets}
     problems = []
     claimed = collections.Counter(plan.values())
     problems += [f"source key {k!r} would fill {n} Flax leaves" for k, n in claimed.items() if n > 1]
@@ -144,40 +220,61 @@ def plan_conversion(shapes: dict[str, tuple[int, ...]], config: BackboneConfig):
     if missing:
         problems.append(f"missing from the checkpoint ({len(missing)}): {missing}")
     for path, key in plan.items():
-        expected = source_shape(path[-1], targets[path])
+        expected = source_shape(path, targets[path])
         if key in shapes and tuple(shapes[key]) != expected:
             problems.append(f"shape mismatch for {key!r}: checkpoint has {tuple(shapes[key])}, "
                             f"the model needs {expected} (Flax leaf {'/'.join(path)} {targets[path]})")
     mapped = set(plan.values())
-    unexpected = sorted(k for k in shapes if k not in mapped and dropped_reason(k) is None)
+    unexpected = sorted(k for k in shapes if k not in mapped and dropped_reason(k, extra_dropped) is None)
     if unexpected:
         problems.append(f"unexpected tensors in the checkpoint ({len(unexpected)}), neither mapped nor on the "
                         f"dropped list: {unexpected}")
     if problems:
-        raise ConversionError("checkpoint does not match the VGGT backbone:\n  " + "\n  ".join(problems))
+        kind = "UniPR-3D model" if isinstance(config, UniPR3DConfig) else "VGGT backbone"
+        raise ConversionError(f"checkpoint does not match the {kind}:\n  " + "\n  ".join(problems))
     dropped = sorted(k for k in shapes if k not in mapped)
     return plan, dropped
 
 
-def convert_source(source: TensorSource, **overrides):
-    """Returns (config, params as a nested dict of host-resident jax arrays, report).
+def convert_source(source: TensorSource, stored_lora: str = "apply", lora_alpha: float | None = None,
+                   **overrides):
+    """Returns (config, variables as a nested dict of host-resident jax arrays, report).
 
-    Each tensor is read, transposed and moved into a jax array before the next one is read; jax arrays (unlike
-    numpy ones) are written by Orbax without an extra full copy, so peak memory stays near 1.5x the checkpoint.
+    For UniPR-3D checkpoints `stored_lora` says what to do with stored LoRA adapters: "apply" them on top of the
+    stored base weights (what the reference evaluation computes; the released checkpoints most likely hold base
+    weights with the update already merged, so this counts it twice, as the published numbers do) or "ignore"
+    them (the stored base weights alone, the model as validated during training). Each tensor is read, transposed
+    and moved into a jax array before the next one is read; jax arrays (unlike numpy ones) are written by Orbax
+    without an extra full copy, so peak memory stays near 1.5x the checkpoint.
     """
-    config, notes = infer_config(source.shapes, **overrides)
-    plan, dropped = plan_conversion(source.shapes, config)
+    notes = []
+    if source.strip_common_prefix(LIGHTNING_PREFIX):
+        notes.append(f"keys carried the Lightning prefix {LIGHTNING_PREFIX!r}; stripped")
+    extra_dropped = {}
+    if is_unipr3d(source.shapes):
+        config, more = infer_unipr3d_config(source.shapes, source.metadata.get("hyper_parameters"), stored_lora,
+                                            lora_alpha, **overrides)
+        if stored_lora == "ignore":
+            extra_dropped = {k: "stored LoRA adapters, not applied (stored_lora='ignore')" for k in source.shapes
+                             if k.endswith((".lora_A", ".lora_B"))}
+        has_lora = any(k.endswith(".lora_A") for k in source.shapes)
+        notes.append(f"LoRA: {lora_description(stored_lora) if has_lora else 'none stored'}")
+    else:
+        config, more = infer_config(source.shapes, **overrides)
+    notes += more
+    plan, dropped = plan_conversion(source.shapes, config, extra_dropped)
     host = jax.devices("cpu")[0]
     flat = {}
     for path, key in plan.items():
-        flat[path] = jax.device_put(to_flax_layout(path[-1], source.get(key)), host)
-    params = traverse_util.unflatten_dict(flat)
+        flat[path] = jax.device_put(to_flax_layout(path, source.get(key)), host)
+    variables = traverse_util.unflatten_dict(flat)
     by_reason = collections.defaultdict(list)
     for key in dropped:
-        by_reason[dropped_reason(key)].append(key)
+        by_reason[dropped_reason(key, extra_dropped)].append(key)
     report = {
         "source": os.fspath(source.path),
         "format": source.format,
+        "model": "unipr3d" if isinstance(config, UniPR3DConfig) else "vggt",
         "source_tensors": len(source.shapes),
         "mapped_tensors": len(plan),
         "mapped_parameters": int(sum(a.size for a in flat.values())),
@@ -185,10 +282,33 @@ def convert_source(source: TensorSource, **overrides):
         "dropped": {reason: {"count": len(keys), "parameters": int(sum(math.prod(source.shapes[k]) for k in keys)),
                              "keys": keys} for reason, keys in sorted(by_reason.items())},
         "source_dtypes": dict(collections.Counter(source.dtypes.values())),
-        "config": dataclasses.asdict(config),
+        "config": json.loads(config_json(config)),
         "notes": notes,
     }
-    return config, params, report
+    return config, variables, report
+
+
+def lora_description(stored_lora: str) -> str:
+    if stored_lora == "apply":
+        return ("applied on top of the stored base weights (stored_lora='apply'), as the reference evaluation "
+                "does; use stored_lora='ignore' for the stored base weights alone")
+    return "ignored (stored_lora='ignore'): the stored base weights alone"
+
+
+def config_json(config: BackboneConfig | UniPR3DConfig) -> str:
+    if isinstance(config, UniPR3DConfig):
+        return config.to_json()
+    return json.dumps({"model": "vggt", **dataclasses.asdict(config)}, indent=2, sort_keys=True)
+
+
+def config_from_json(text: str, source: str) -> BackboneConfig | UniPR3DConfig:
+    values = json.loads(text)
+    kind = values.pop("model", None)
+    if kind == "vggt":
+        return BackboneConfig.from_dict(values, source)
+    if kind == "unipr3d":
+        return UniPR3DConfig.from_dict(values, source)
+    raise ValueError(f"{source}: 'model' must be 'vggt' or 'unipr3d', got {kind!r}")
 
 
 def check_output_free(dst: str | os.PathLike) -> Path:
@@ -198,8 +318,8 @@ def check_output_free(dst: str | os.PathLike) -> Path:
     return dst
 
 
-def write_converted(dst: str | os.PathLike, config: BackboneConfig, params, report) -> Path:
-    """Writes params (Orbax), config and report into a temporary sibling, then renames it to dst."""
+def write_converted(dst: str | os.PathLike, config: BackboneConfig | UniPR3DConfig, variables, report) -> Path:
+    """Writes variables (Orbax), config and report into a temporary sibling, then renames it to dst."""
     import orbax.checkpoint as ocp
 
     dst = check_output_free(dst)
@@ -209,9 +329,9 @@ def write_converted(dst: str | os.PathLike, config: BackboneConfig, params, repo
     staging.mkdir()
     try:
         checkpointer = ocp.StandardCheckpointer()
-        checkpointer.save(staging / PARAMS_DIR, params)
+        checkpointer.save(staging / VARIABLES_DIR, variables)
         checkpointer.wait_until_finished()
-        (staging / CONFIG_FILE).write_text(config.to_json() + "\n")
+        (staging / CONFIG_FILE).write_text(config_json(config) + "\n")
         (staging / REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
         if dst.exists():
             dst.rmdir()
@@ -223,18 +343,24 @@ def write_converted(dst: str | os.PathLike, config: BackboneConfig, params, repo
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.convert", description=__doc__.split("\n")[0])
-    parser.add_argument("src", help="VGGT checkpoint: .safetensors, or a .pt/.pth state dict (needs torch)")
+    parser.add_argument("src", help="VGGT or UniPR-3D checkpoint: .safetensors, or a .pt/.pth/.ckpt state dict "
+                                    "or Lightning checkpoint (needs torch)")
     parser.add_argument("dst", help="output directory (must not exist yet)")
     parser.add_argument("--num-heads", type=int, help="aggregator heads (checked against the q_norm shape)")
     parser.add_argument("--dino-num-heads", type=int, help="DINOv2 heads (not determined by shapes; "
                                                            "default: the aggregator's)")
+    parser.add_argument("--stored-lora", choices=STORED_LORA_CHOICES, default="apply",
+                        help="UniPR-3D LoRA adapters: apply them on top of the stored base weights (default, what "
+                             "the reference evaluation computes) or ignore them (stored base weights alone)")
+    parser.add_argument("--lora-alpha", type=float, help="LoRA alpha when the checkpoint does not store it "
+                                                         "(default: 2 x rank, the released scaling)")
     args = parser.parse_args(argv)
     try:
         check_output_free(args.dst)  # before the minutes a full-size conversion takes
         with open_checkpoint(args.src) as source:
-            config, params, report = convert_source(source, num_heads=args.num_heads,
-                                                    dino_num_heads=args.dino_num_heads)
-        dst = write_converted(args.dst, config, params, report)
+            config, variables, report = convert_source(source, args.stored_lora, args.lora_alpha,
+                                                       num_heads=args.num_heads, dino_num_heads=args.dino_num_heads)
+        dst = write_converted(args.dst, config, variables, report)
     except (CheckpointError, ConversionError, FileExistsError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

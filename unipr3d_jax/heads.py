@@ -30,13 +30,14 @@ class GeM(nn.Module):
     eps: float = 1e-6
 
     @nn.compact
-    def __call__(self, x, axis: int):
+    def __call__(self, x, axis: int, mask=None):
         p = self.param("p", nn.initializers.constant(3.0), (1,))
-        return gem(x, p[0], self.eps, axis=axis)
+        return gem(x, p[0], self.eps, axis=axis, mask=mask)
 
 
 class TokenPooling(nn.Module):
-    """(B, N, C) tokens to one unit vector per sequence: MLP, L2, GeM over the N tokens, MLP, L2."""
+    """(B, N, C) tokens to one unit vector per sequence: MLP, L2, GeM over the N tokens (those where `token_mask`
+    (B, N) is True), MLP, L2."""
 
     hidden_dim: int = 1024
     mid_dim: int = 512
@@ -45,9 +46,9 @@ class TokenPooling(nn.Module):
     dropout: float = 0.3
 
     @nn.compact
-    def __call__(self, tokens, deterministic: bool = True):
+    def __call__(self, tokens, token_mask=None, deterministic: bool = True):
         x = TwoLayerMLP(self.hidden_dim, self.mid_dim, self.dropout, name="pre_proj")(tokens, deterministic)
-        x = GeM(name="gem")(l2_normalize(x), axis=1)
+        x = GeM(name="gem")(l2_normalize(x), axis=1, mask=None if token_mask is None else token_mask[:, :, None])
         x = TwoLayerMLP(self.post_hidden_dim, self.out_dim, self.dropout, name="post_proj")(x, deterministic)
         return l2_normalize(x)
 
@@ -56,7 +57,8 @@ class SaladHead(nn.Module):
     """Tokens (B, S, 1 + R + P, C) of one sequence each to [patch OT | first-token pooled | register pooled].
 
     The first token (DINOv2's class token) is pooled only when `use_first_token` (the 2D head); the 3D head drops
-    it (VGGT's camera token). Registers and patches of all S frames are pooled and clustered together.
+    it (VGGT's camera token). Registers and patches of all S frames are pooled and clustered together;
+    `frame_mask` (B, S), True for real frames, leaves padded frames out of both.
     """
 
     patch_start_idx: int = 5
@@ -72,26 +74,37 @@ class SaladHead(nn.Module):
     sinkhorn_iters: int = 3
 
     @nn.compact
-    def __call__(self, tokens, deterministic: bool = True):
-        batch, frames, _, width = tokens.shape
+    def __call__(self, tokens, frame_mask=None, deterministic: bool = True):
+        batch, frames, tokens_per_frame, width = tokens.shape
+        patches_per_frame = tokens_per_frame - self.patch_start_idx
+        if frame_mask is not None and patches_per_frame <= self.num_clusters:
+            raise ValueError(f"with a frame_mask a sequence may be a single frame, whose {patches_per_frame} patch "
+                             f"tokens must outnumber the {self.num_clusters} clusters; use larger images")
         tokens = tokens.astype(jnp.float32)
         patches = tokens[:, :, self.patch_start_idx:].reshape(batch, -1, width)  # token index s * P + p
         registers = tokens[:, :, 1:self.patch_start_idx].reshape(batch, -1, width)
-        parts = [self._patch_transport(patches, deterministic)]
+        parts = [self._patch_transport(patches, _per_token(frame_mask, patches_per_frame), deterministic)]
         pooling = dict(hidden_dim=self.token_hidden_dim, mid_dim=self.token_mid_dim,
                        post_hidden_dim=self.token_post_hidden_dim, out_dim=self.token_dim, dropout=self.dropout)
         if self.use_first_token:
-            parts.append(TokenPooling(**pooling, name="camera_token_pooling")(tokens[:, :, 0], deterministic))
-        parts.append(TokenPooling(**pooling, name="register_token_pooling")(registers, deterministic))
+            parts.append(TokenPooling(**pooling, name="camera_token_pooling")(tokens[:, :, 0], frame_mask,
+                                                                              deterministic))
+        parts.append(TokenPooling(**pooling, name="register_token_pooling")(
+            registers, _per_token(frame_mask, self.patch_start_idx - 1), deterministic))
         return jnp.concatenate(parts, axis=-1)
 
-    def _patch_transport(self, patches, deterministic):
+    def _patch_transport(self, patches, token_mask, deterministic):
         features = TwoLayerMLP(self.hidden_dim, self.cluster_dim, self.dropout, name="patch_cluster_features")(
             patches, deterministic)  # (B, n, l)
         scores = TwoLayerMLP(self.hidden_dim, self.num_clusters, self.dropout, name="patch_score")(
             patches, deterministic)  # (B, n, m)
         dust_bin = self.param("dust_bin", nn.initializers.constant(1.0), ())
-        log_p = matching_log_probs(scores.transpose(0, 2, 1), dust_bin, self.sinkhorn_iters)
-        assignment = jnp.exp(log_p[:, :-1])  # drop the dustbin row: (B, m, n)
+        log_p = matching_log_probs(scores.transpose(0, 2, 1), dust_bin, self.sinkhorn_iters, token_mask=token_mask)
+        assignment = jnp.exp(log_p[:, :-1])  # drop the dustbin row: (B, m, n); exactly 0 for masked tokens
         aggregated = l2_normalize(jnp.einsum("bnl,bmn->blm", features, assignment), axis=1)
         return aggregated.reshape(aggregated.shape[0], -1)  # feature-major: index feature * m + cluster
+
+
+def _per_token(frame_mask, tokens_per_frame: int):
+    """(B, S) frame mask to (B, S * tokens_per_frame), frame-major like the flattened tokens."""
+    return None if frame_mask is None else jnp.repeat(frame_mask, tokens_per_frame, axis=1)

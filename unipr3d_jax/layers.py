@@ -7,6 +7,7 @@ import functools
 import flax.linen as nn
 
 from unipr3d_jax.attention import dot_product_attention, rope_2d
+from unipr3d_jax.lora import LoRADense, LoRASettings
 
 # PyTorch's LayerNorm computes the variance in two passes; Flax's fast variance (E[x^2] - E[x]^2) differs in float32.
 LayerNorm = functools.partial(nn.LayerNorm, use_fast_variance=False)
@@ -23,13 +24,14 @@ class LayerScale(nn.Module):
 
 class Mlp(nn.Module):
     hidden_dim: int
+    lora: LoRASettings | None = None
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, deterministic: bool = True):
         width = x.shape[-1]
-        x = nn.Dense(self.hidden_dim, name="fc1")(x)
+        x = LoRADense(self.hidden_dim, self.lora, name="fc1")(x, deterministic)
         x = nn.gelu(x, approximate=False)  # the reference uses the exact erf GELU
-        return nn.Dense(width, name="fc2")(x)
+        return LoRADense(width, self.lora, name="fc2")(x, deterministic)
 
 
 class Attention(nn.Module):
@@ -40,12 +42,14 @@ class Attention(nn.Module):
     qk_norm_eps: float = 1e-5
     rope_frequency: float = 100.0
     implementation: str | None = None
+    lora: LoRASettings | None = None
 
     @nn.compact
-    def __call__(self, x, positions=None, mask=None):
+    def __call__(self, x, positions=None, mask=None, deterministic: bool = True):
         batch, tokens, width = x.shape
         head_dim = width // self.num_heads
-        qkv = nn.Dense(3 * width, name="qkv")(x).reshape(batch, tokens, 3, self.num_heads, head_dim)
+        qkv = LoRADense(3 * width, self.lora, name="qkv")(x, deterministic)
+        qkv = qkv.reshape(batch, tokens, 3, self.num_heads, head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.qk_norm:
             q = LayerNorm(epsilon=self.qk_norm_eps, name="q_norm")(q)
@@ -54,7 +58,7 @@ class Attention(nn.Module):
             q = rope_2d(q, positions, self.rope_frequency)
             k = rope_2d(k, positions, self.rope_frequency)
         out = dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
-        return nn.Dense(width, name="proj")(out.reshape(batch, tokens, width))
+        return LoRADense(width, self.lora, name="proj")(out.reshape(batch, tokens, width), deterministic)
 
 
 class Block(nn.Module):
@@ -67,12 +71,14 @@ class Block(nn.Module):
     rope_frequency: float = 100.0
     layer_scale_init: float = 1.0
     implementation: str | None = None
+    lora: LoRASettings | None = None
 
     @nn.compact
-    def __call__(self, x, positions=None, mask=None):
+    def __call__(self, x, positions=None, mask=None, deterministic: bool = True):
         attn = Attention(self.num_heads, qk_norm=self.qk_norm, rope_frequency=self.rope_frequency,
-                         implementation=self.implementation, name="attn")
-        h = attn(LayerNorm(epsilon=self.norm_eps, name="norm1")(x), positions, mask)
+                         implementation=self.implementation, lora=self.lora, name="attn")
+        h = attn(LayerNorm(epsilon=self.norm_eps, name="norm1")(x), positions, mask, deterministic)
         x = x + LayerScale(self.layer_scale_init, name="ls1")(h)
-        h = Mlp(self.mlp_dim, name="mlp")(LayerNorm(epsilon=self.norm_eps, name="norm2")(x))
+        h = Mlp(self.mlp_dim, self.lora, name="mlp")(LayerNorm(epsilon=self.norm_eps, name="norm2")(x),
+                                                      deterministic)
         return x + LayerScale(self.layer_scale_init, name="ls2")(h)

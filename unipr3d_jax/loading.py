@@ -1,8 +1,7 @@
-"""`load_backbone`: a VGGT backbone and its variables from a PyTorch checkpoint or a converted directory."""
+"""`load_backbone` and `load_unipr3d`: a model and its variables from a PyTorch checkpoint or a converted directory."""
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -12,8 +11,11 @@ from flax import traverse_util
 
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.checkpoint_io import open_checkpoint
-from unipr3d_jax.config import BackboneConfig
-from unipr3d_jax.convert import CONFIG_FILE, PARAMS_DIR, ConversionError, convert_source, target_shapes
+from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
+from unipr3d_jax.convert import (CONFIG_FILE, STORED_LORA_CHOICES, VARIABLES_DIR, ConversionError, config_from_json,
+                                 convert_source, lora_description, target_shapes)
+from unipr3d_jax.lora import LORA_COLLECTION
+from unipr3d_jax.model import UniPR3D
 
 # Fields that only change how the model computes, not which weights it has.
 _RUNTIME_FIELDS = {"attention_implementation"}
@@ -26,36 +28,79 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
     `python -m unipr3d_jax.convert`. `overrides` are BackboneConfig fields: for a directory only runtime fields
     such as attention_implementation; for a checkpoint also num_heads / dino_num_heads.
     """
+    config, variables = _load(Path(src), BackboneConfig, overrides)
+    return VGGTBackbone(config), variables
+
+
+def load_unipr3d(src: str | os.PathLike, stored_lora: str = "apply", lora_alpha: float | None = None,
+                 **overrides) -> tuple[UniPR3D, dict]:
+    """Returns (model, variables) with `model.apply(variables, images, frame_mask=None)` -> descriptors.
+
+    `src` is a released UniPR-3D checkpoint (a Lightning `.ckpt`, or a `.pt`/`.safetensors` state dict with the
+    reference's keys), converted in memory, or a directory written by `python -m unipr3d_jax.convert`.
+
+    `stored_lora` decides what stored LoRA adapters mean. The released checkpoints very likely hold base weights
+    that already include the merged LoRA update, next to lora_A/lora_B, and the authors' evaluation merges again
+    on load. "apply" (default) reproduces that evaluation: stored base plus LoRA, in a separate "lora" collection.
+    "ignore" takes the stored base weights alone (the model as it was validated during training). The choice is
+    printed. `lora_alpha` is needed only for plain state dicts of models whose alpha is not 2 x rank.
+    """
+    if stored_lora not in STORED_LORA_CHOICES:
+        raise ValueError(f"stored_lora must be one of {STORED_LORA_CHOICES}, got {stored_lora!r}")
     src = Path(src)
     if src.is_dir():
-        config, params = _load_converted(src, overrides)
+        config, variables = _load(src, UniPR3DConfig, overrides)
+        if stored_lora == "ignore" and LORA_COLLECTION in variables:
+            variables = {k: v for k, v in variables.items() if k != LORA_COLLECTION}
+            config = UniPR3DConfig(config.backbone.replace(lora_rank=0), config.heads)
+    else:
+        config, variables = _load(src, UniPR3DConfig, dict(overrides, stored_lora=stored_lora,
+                                                           lora_alpha=lora_alpha))
+    has_lora = LORA_COLLECTION in variables
+    print(f"load_unipr3d({src}): LoRA " + (lora_description(stored_lora) if has_lora or stored_lora == "ignore"
+                                            else "none in this checkpoint"))
+    return UniPR3D(config), variables
+
+
+def _load(src: Path, kind: type, overrides: dict):
+    if src.is_dir():
+        config, variables = _load_converted(src, overrides)
     else:
         with open_checkpoint(src) as source:
-            config, params, _ = convert_source(source, **overrides)
-    return VGGTBackbone(config), {"params": jax.device_put(params)}
+            config, variables, _ = convert_source(source, **overrides)
+    if not isinstance(config, kind):
+        wanted = "a UniPR-3D model" if kind is UniPR3DConfig else "a VGGT backbone"
+        found = "a UniPR-3D model" if isinstance(config, UniPR3DConfig) else "a VGGT backbone"
+        hint = " (load_unipr3d)" if found == "a UniPR-3D model" else " (load_backbone)"
+        raise ConversionError(f"{src}: holds {found}{hint}, not {wanted}")
+    return config, jax.device_put(variables)
 
 
 def _load_converted(directory: Path, overrides: dict):
     import orbax.checkpoint as ocp
 
     config_path = directory / CONFIG_FILE
-    if not config_path.is_file() or not (directory / PARAMS_DIR).is_dir():
-        raise FileNotFoundError(f"{directory}: not a converted backbone (expected {CONFIG_FILE} and {PARAMS_DIR}/)")
+    if not config_path.is_file() or not (directory / VARIABLES_DIR).is_dir():
+        raise FileNotFoundError(f"{directory}: not a converted model (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
     size_overrides = sorted(set(overrides) - _RUNTIME_FIELDS)
     if size_overrides:
         raise ValueError(f"{directory}: {size_overrides} are fixed by the converted weights; only "
                          f"{sorted(_RUNTIME_FIELDS)} can be overridden")
-    config = BackboneConfig.from_dict(json.loads(config_path.read_text()), source=str(config_path)).replace(**overrides)
+    config = config_from_json(config_path.read_text(), str(config_path))
+    if isinstance(config, UniPR3DConfig):
+        config = UniPR3DConfig(config.backbone.replace(**overrides), config.heads)
+    else:
+        config = config.replace(**overrides)
     expected = target_shapes(config)
     checkpointer = ocp.StandardCheckpointer()
-    stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / PARAMS_DIR).item_metadata.tree)
+    stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
     stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
     if stored_shapes != expected:
         missing = sorted("/".join(p) for p in set(expected) - set(stored_shapes))
         extra = sorted("/".join(p) for p in set(stored_shapes) - set(expected))
         wrong = sorted(f"{'/'.join(p)}: stored {stored_shapes[p]}, config needs {s}"
                        for p, s in expected.items() if p in stored_shapes and stored_shapes[p] != s)
-        raise ConversionError(f"{directory}: stored parameters do not match {CONFIG_FILE}: missing {missing}, "
+        raise ConversionError(f"{directory}: stored variables do not match {CONFIG_FILE}: missing {missing}, "
                               f"unexpected {extra}, shape mismatches {wrong}")
     target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32) for p, s in expected.items()})
-    return config, checkpointer.restore(directory.absolute() / PARAMS_DIR, target)
+    return config, checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)

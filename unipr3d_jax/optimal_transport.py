@@ -5,59 +5,70 @@ Plain float32 `jnp` functions (the heads call them under any compute dtype), dif
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 
 
-def log_sinkhorn(log_a, log_b, scores, num_iters: int, reg: float = 1.0):
+# Log-probability given to masked tokens: finite (no inf - inf downstream), yet exp() of it is exactly 0.
+_NO_MASS = -1e30
+
+
+def log_sinkhorn(log_a, log_b, scores, num_iters: int, reg: float = 1.0, col_mask=None):
     """Entropic transport plan in the log domain for (batch, rows, cols) `scores`.
 
     `log_a` (batch, rows) and `log_b` (batch, cols) are the log marginals. Each iteration updates the row
     potentials u and then the column potentials v, so the columns of the result are normalised exactly and the
-    rows approximately. Returns scores/reg + u + v.
+    rows approximately. `col_mask` (batch, cols), True for real columns, leaves the others out of the problem:
+    their entries come out as a huge negative number (exp() gives 0). Returns scores/reg + u + v.
     """
     scores = scores.astype(jnp.float32) / reg
     log_a, log_b = log_a.astype(jnp.float32), log_b.astype(jnp.float32)
+    row_where = None if col_mask is None else col_mask[:, None, :]
 
     def step(carry, _):
         _, v = carry
-        u = log_a - jax.nn.logsumexp(scores + v[:, None, :], axis=2)
+        u = log_a - jax.nn.logsumexp(scores + v[:, None, :], axis=2, where=row_where)
         v = log_b - jax.nn.logsumexp(scores + u[:, :, None], axis=1)
         return (u, v), None
 
     (u, v), _ = jax.lax.scan(step, (jnp.zeros_like(log_a), jnp.zeros_like(log_b)), None, length=num_iters)
-    return scores + u[:, :, None] + v[:, None, :]
+    plan = scores + u[:, :, None] + v[:, None, :]
+    return plan if col_mask is None else jnp.where(row_where, plan, _NO_MASS)
 
 
-def dustbin_marginals(num_clusters: int, num_tokens: int):
-    """Log marginals of SALAD's problem: every cluster and token -log(n + m); the dustbin row also gets log(n - m)."""
-    if num_tokens <= num_clusters:
-        raise ValueError(f"optimal transport needs more tokens than clusters (the dustbin's mass is log(n - m)); "
-                         f"got {num_tokens} tokens for {num_clusters} clusters")
-    norm = -math.log(num_tokens + num_clusters)
-    log_a = jnp.full((num_clusters + 1,), norm, jnp.float32).at[-1].add(math.log(num_tokens - num_clusters))
-    return log_a, jnp.full((num_tokens,), norm, jnp.float32)
+def dustbin_marginals(num_clusters: int, token_counts, num_tokens: int):
+    """Log marginals of SALAD's problem for (batch,) real-token counts n over `num_tokens` columns: every cluster
+    and token gets -log(n + m), the dustbin row additionally log(n - m)."""
+    counts = jnp.asarray(token_counts, jnp.float32)
+    norm = -jnp.log(counts + num_clusters)
+    log_a = jnp.broadcast_to(norm[:, None], (counts.shape[0], num_clusters + 1))
+    log_a = log_a.at[:, -1].add(jnp.log(counts - num_clusters))
+    return log_a, jnp.broadcast_to(norm[:, None], (counts.shape[0], num_tokens))
 
 
-def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1.0):
+def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1.0, token_mask=None):
     """Log assignment of n tokens to m clusters plus a dustbin row, for (batch, m, n) scores.
 
     The dustbin row holds one learned score; the result is shifted by log(n + m) so that each column sums to 1.
+    `token_mask` (batch, n), True for real tokens, solves each row's problem over its real tokens only (n is then
+    the per-row count); masked columns come out hugely negative. The dustbin's mass log(n - m) needs
+    n > m: checked here for the total n; with a mask, a row with n <= m real tokens yields NaN.
     """
     batch, num_clusters, num_tokens = scores.shape
-    log_a, log_b = dustbin_marginals(num_clusters, num_tokens)
+    if num_tokens <= num_clusters:
+        raise ValueError(f"optimal transport needs more tokens than clusters (the dustbin's mass is log(n - m)); "
+                         f"got {num_tokens} tokens for {num_clusters} clusters")
+    counts = jnp.full((batch,), num_tokens) if token_mask is None else jnp.sum(token_mask, axis=1)
+    log_a, log_b = dustbin_marginals(num_clusters, counts, num_tokens)
     dustbin = jnp.broadcast_to(jnp.asarray(dustbin_score, jnp.float32), (batch, 1, num_tokens))
     augmented = jnp.concatenate([scores.astype(jnp.float32), dustbin], axis=1)
-    log_p = log_sinkhorn(jnp.broadcast_to(log_a, (batch, num_clusters + 1)), jnp.broadcast_to(log_b, (batch, num_tokens)),
-                         augmented, num_iters, reg)
-    return log_p + math.log(num_tokens + num_clusters)
+    log_p = log_sinkhorn(log_a, log_b, augmented, num_iters, reg, col_mask=token_mask)
+    return log_p - log_a[:, :1, None]  # + log(n + m)
 
 
-def gem(x, p, eps: float = 1e-6, axis=-2):
-    """Generalised mean over `axis`: mean(clip(x, eps)^p)^(1/p)."""
-    return jnp.mean(jnp.clip(x, eps) ** p, axis=axis) ** (1.0 / p)
+def gem(x, p, eps: float = 1e-6, axis=-2, mask=None):
+    """Generalised mean over `axis`: mean(clip(x, eps)^p)^(1/p); `mask` (broadcastable to x) selects the entries."""
+    return jnp.mean(jnp.clip(x, eps) ** p, axis=axis, where=mask) ** (1.0 / p)
 
 
 def l2_normalize(x, axis=-1, eps: float = 1e-12):

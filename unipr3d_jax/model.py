@@ -1,0 +1,89 @@
+"""UniPR-3D: one place descriptor for an image or a sequence of images.
+
+The VGGT backbone encodes the frames; the 3D ("geo") head pools the last aggregator layer (registers and patches)
+and the 2D ("dino") head pools the DINOv2 outputs (class token, registers, patches). The descriptor is
+[geo patch OT | geo registers | dino patch OT | dino class | dino registers], not renormalised as a whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unipr3d_jax.backbone import VGGTBackbone
+from unipr3d_jax.config import UniPR3DConfig
+from unipr3d_jax.heads import SaladHead
+from unipr3d_jax.lora import fold_adapters
+
+
+def check_frame_mask(frame_mask, batch: int, frames: int):
+    """Checks the shape and dtype of a (batch, frames) mask, and its values when they are known (not traced).
+
+    Frame 0 is the anchor of each sequence (it gets the first-frame tokens), so it must be real; that also rules
+    out empty sequences. Under `jit` the values cannot be checked here: such sequences get NaN descriptors.
+    """
+    if frame_mask is None:
+        return None
+    if tuple(frame_mask.shape) != (batch, frames) or frame_mask.dtype != jnp.bool_:
+        raise ValueError(f"frame_mask must be boolean (batch, frames) = {(batch, frames)}, "
+                         f"got {frame_mask.dtype} {tuple(frame_mask.shape)}")
+    if not isinstance(frame_mask, jax.core.Tracer):
+        bad = np.flatnonzero(~np.asarray(frame_mask)[:, 0])
+        if bad.size:
+            raise ValueError(f"frame_mask: sequence(s) {bad.tolist()} have their first frame masked; frame 0 is "
+                             "the anchor and must be a real frame (put real frames first, padding last)")
+    return frame_mask
+
+
+class UniPR3D(nn.Module):
+    """Images (B, S, H, W, 3) in [0, 1] to descriptors (B, D) float32, D = `config.descriptor_dim`.
+
+    `frame_mask` (B, S), True for real frames, lets sequences of different lengths share a batch: padded frames
+    are left out of global attention, pooling and transport (their pixels are replaced by zeros first).
+    `deterministic=False` enables dropout (heads, LoRA) and needs the rng "dropout".
+    """
+
+    config: UniPR3DConfig
+
+    @nn.compact
+    def __call__(self, images, frame_mask=None, deterministic: bool = True):
+        c = self.config
+        if images.ndim != 5:
+            raise ValueError(f"images must be (batch, frames, height, width, 3), got shape {images.shape}")
+        batch, frames = images.shape[:2]
+        frame_mask = check_frame_mask(frame_mask, batch, frames)
+        if frame_mask is not None:
+            images = jnp.where(frame_mask[:, :, None, None, None], images, jnp.zeros((), images.dtype))
+        out = VGGTBackbone(c.backbone, name="aggregator")(images, frame_mask, deterministic=deterministic)
+        dino_tokens = jnp.concatenate([out["dino_cls"][:, :, None], out["dino_registers"], out["dino_patches"]],
+                                      axis=2)
+        head = functools.partial(SaladHead, patch_start_idx=out["patch_start_idx"], **dataclasses.asdict(c.heads))
+        geo = head(use_first_token=False, name="geo_salad_head")(out["layers"][-1], frame_mask, deterministic)
+        dino = head(use_first_token=True, name="dino_salad_head")(dino_tokens, frame_mask, deterministic)
+        descriptor = jnp.concatenate([geo, dino], axis=-1)
+        if frame_mask is not None:
+            descriptor = jnp.where(frame_mask[:, :1], descriptor, jnp.nan)
+        return descriptor
+
+
+def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
+    """Random variables ({"params"}, plus {"lora"} when config.backbone.lora_rank > 0) for this config."""
+    model = UniPR3D(config)
+    grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
+    side = grid * config.backbone.patch_size
+    return model, model.init(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
+
+
+def merge_lora(model: UniPR3D, variables: dict) -> dict:
+    """Folds the model's LoRA adapters into the base kernels and drops the "lora" collection; `model.apply` on the
+    result gives the same descriptors, without the adapters' extra matmuls."""
+    lora = model.config.backbone.lora
+    if lora is None:
+        raise ValueError("the model has no LoRA adapters (lora_rank=0); nothing to merge")
+    return fold_adapters(variables, lora.scaling)
