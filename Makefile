@@ -21,6 +21,9 @@ bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --size tiny --resolution 70x98 --frames 3 --batch 2 --repeats 10
 	$(PY) benchmarks/backbone.py --size tiny
 	$(PY) benchmarks/backbone.py --size base --resolution 196x252 --frames 2 --repeats 3
+	$(PY) benchmarks/descriptor.py --frames 1 --batch 4
+	$(PY) benchmarks/descriptor.py --frames 5 --batch 1
+	$(PY) benchmarks/sinkhorn.py
 
 clean:
 	rm -rf $(VENV) runs

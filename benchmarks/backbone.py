@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report  # noqa: E402
+from common import report
 
-from unipr3d_jax import init_backbone, preset  # noqa: E402
-from unipr3d_jax.config import PRESETS  # noqa: E402
+from unipr3d_jax import init_backbone, preset
+from unipr3d_jax.config import PRESETS
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report  # noqa: E402
+from common import report
 
 KEYS_FILE = Path(__file__).parents[1] / "tests" / "fixtures" / "vggt_full_keys.json"
 

@@ -88,8 +88,9 @@ def test_attention_rejects_wrong_layout():
 
 
 def test_random_init_matches_config_and_converter_tree():
-    from unipr3d_jax.convert import target_shapes
     from flax import traverse_util
+
+    from unipr3d_jax.convert import target_shapes
 
     config = preset("tiny", depth=3)
     model, variables = init_backbone(config, jax.random.key(0))

@@ -51,7 +51,7 @@ class TensorSource:
     def close(self) -> None:
         self._opened = None
 
-    def __enter__(self) -> "TensorSource":
+    def __enter__(self) -> TensorSource:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -154,7 +154,7 @@ class UniPR3DConfig:
         return json.dumps({"model": "unipr3d", **dataclasses.asdict(self)}, indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], source: str = "config") -> "UniPR3DConfig":
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> UniPR3DConfig:
         values = dict(values)
         if values.pop("model", "unipr3d") != "unipr3d" or set(values) != {"backbone", "heads"}:
             raise ValueError(f"{source}: expected a UniPR-3D config with keys model='unipr3d', backbone, heads; "

@@ -30,8 +30,7 @@ from flax import traverse_util
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.checkpoint_io import CheckpointError, TensorSource, open_checkpoint
 from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig
-from unipr3d_jax.lora import LORA_COLLECTION
-from unipr3d_jax.model import UniPR3D, init_unipr3d
+from unipr3d_jax.model import init_unipr3d
 
 SOURCE_PREFIX = "aggregator."
 LIGHTNING_PREFIX = "model."

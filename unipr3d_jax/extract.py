@@ -62,7 +62,7 @@ def main(argv=None) -> int:
         return 1
     np.savez(args.out, **features)
     for name, value in features.items():
-        print(f"{name:16s} {str(np.shape(value)):28s}")
+        print(f"{name:16s} {np.shape(value)!s:28s}")
     print(f"wrote {args.out}")
     return 0
 

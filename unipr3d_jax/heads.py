@@ -75,7 +75,7 @@ class SaladHead(nn.Module):
 
     @nn.compact
     def __call__(self, tokens, frame_mask=None, deterministic: bool = True):
-        batch, frames, tokens_per_frame, width = tokens.shape
+        batch, _, tokens_per_frame, width = tokens.shape
         patches_per_frame = tokens_per_frame - self.patch_start_idx
         if frame_mask is not None and patches_per_frame <= self.num_clusters:
             raise ValueError(f"with a frame_mask a sequence may be a single frame, whose {patches_per_frame} patch "

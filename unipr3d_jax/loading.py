@@ -12,8 +12,16 @@ from flax import traverse_util
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.checkpoint_io import open_checkpoint
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
-from unipr3d_jax.convert import (CONFIG_FILE, STORED_LORA_CHOICES, VARIABLES_DIR, ConversionError, config_from_json,
-                                 convert_source, lora_description, target_shapes)
+from unipr3d_jax.convert import (
+    CONFIG_FILE,
+    STORED_LORA_CHOICES,
+    VARIABLES_DIR,
+    ConversionError,
+    config_from_json,
+    convert_source,
+    lora_description,
+    target_shapes,
+)
 from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
 
@@ -69,10 +77,9 @@ def _load(src: Path, kind: type, overrides: dict):
         with open_checkpoint(src) as source:
             config, variables, _ = convert_source(source, **overrides)
     if not isinstance(config, kind):
-        wanted = "a UniPR-3D model" if kind is UniPR3DConfig else "a VGGT backbone"
-        found = "a UniPR-3D model" if isinstance(config, UniPR3DConfig) else "a VGGT backbone"
-        hint = " (load_unipr3d)" if found == "a UniPR-3D model" else " (load_backbone)"
-        raise ConversionError(f"{src}: holds {found}{hint}, not {wanted}")
+        found, loader = ("a UniPR-3D model", "load_unipr3d") if isinstance(config, UniPR3DConfig) else (
+            "a VGGT backbone", "load_backbone")
+        raise ConversionError(f"{src}: holds {found}; load it with {loader}")
     return config, jax.device_put(variables)
 
 

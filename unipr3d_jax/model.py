@@ -77,7 +77,7 @@ def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
     model = UniPR3D(config)
     grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
     side = grid * config.backbone.patch_size
-    return model, model.init(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
+    return model, jax.jit(model.init)(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
 
 
 def merge_lora(model: UniPR3D, variables: dict) -> dict:

@@ -8,18 +8,18 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-
 # Log-probability given to masked tokens: finite (no inf - inf downstream), yet exp() of it is exactly 0.
 _NO_MASS = -1e30
 
 
-def log_sinkhorn(log_a, log_b, scores, num_iters: int, reg: float = 1.0, col_mask=None):
+def log_sinkhorn(log_a, log_b, scores, num_iters: int, reg: float = 1.0, col_mask=None, unroll: int | bool = 1):
     """Entropic transport plan in the log domain for (batch, rows, cols) `scores`.
 
     `log_a` (batch, rows) and `log_b` (batch, cols) are the log marginals. Each iteration updates the row
     potentials u and then the column potentials v, so the columns of the result are normalised exactly and the
     rows approximately. `col_mask` (batch, cols), True for real columns, leaves the others out of the problem:
-    their entries come out as a huge negative number (exp() gives 0). Returns scores/reg + u + v.
+    their entries come out as a huge negative number (exp() gives 0). `unroll` is passed to `lax.scan`.
+    Returns scores/reg + u + v.
     """
     scores = scores.astype(jnp.float32) / reg
     log_a, log_b = log_a.astype(jnp.float32), log_b.astype(jnp.float32)
@@ -31,7 +31,8 @@ def log_sinkhorn(log_a, log_b, scores, num_iters: int, reg: float = 1.0, col_mas
         v = log_b - jax.nn.logsumexp(scores + u[:, :, None], axis=1)
         return (u, v), None
 
-    (u, v), _ = jax.lax.scan(step, (jnp.zeros_like(log_a), jnp.zeros_like(log_b)), None, length=num_iters)
+    (u, v), _ = jax.lax.scan(step, (jnp.zeros_like(log_a), jnp.zeros_like(log_b)), None, length=num_iters,
+                             unroll=unroll)
     plan = scores + u[:, :, None] + v[:, None, :]
     return plan if col_mask is None else jnp.where(row_where, plan, _NO_MASS)
 
@@ -46,13 +47,15 @@ def dustbin_marginals(num_clusters: int, token_counts, num_tokens: int):
     return log_a, jnp.broadcast_to(norm[:, None], (counts.shape[0], num_tokens))
 
 
-def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1.0, token_mask=None):
+def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1.0, token_mask=None,
+                       unroll: int | bool = True):
     """Log assignment of n tokens to m clusters plus a dustbin row, for (batch, m, n) scores.
 
     The dustbin row holds one learned score; the result is shifted by log(n + m) so that each column sums to 1.
     `token_mask` (batch, n), True for real tokens, solves each row's problem over its real tokens only (n is then
     the per-row count); masked columns come out hugely negative. The dustbin's mass log(n - m) needs
-    n > m: checked here for the total n; with a mask, a row with n <= m real tokens yields NaN.
+    n > m: checked here for the total n; with a mask, a row with n <= m real tokens yields NaN. The few
+    iterations are unrolled by default, which makes the backward pass faster (benchmarks/sinkhorn.py).
     """
     batch, num_clusters, num_tokens = scores.shape
     if num_tokens <= num_clusters:
@@ -62,7 +65,7 @@ def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1
     log_a, log_b = dustbin_marginals(num_clusters, counts, num_tokens)
     dustbin = jnp.broadcast_to(jnp.asarray(dustbin_score, jnp.float32), (batch, 1, num_tokens))
     augmented = jnp.concatenate([scores.astype(jnp.float32), dustbin], axis=1)
-    log_p = log_sinkhorn(log_a, log_b, augmented, num_iters, reg, col_mask=token_mask)
+    log_p = log_sinkhorn(log_a, log_b, augmented, num_iters, reg, col_mask=token_mask, unroll=unroll)
     return log_p - log_a[:, :1, None]  # + log(n + m)
 
 

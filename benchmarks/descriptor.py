@@ -1,0 +1,61 @@
+"""UniPR-3D descriptor throughput: single images and sequences, compile time apart from steady state.
+
+    python benchmarks/descriptor.py --size tiny --resolution 392x518 --frames 1 --batch 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import report
+
+from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset
+from unipr3d_jax.config import PRESETS
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--size", choices=sorted(PRESETS), default="tiny", help="backbone size; heads are full size")
+    parser.add_argument("--resolution", default="392x518", help="HxW, multiples of 14")
+    parser.add_argument("--frames", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--lora-rank", type=int, default=8)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--name", help="JSON name under benchmarks/results (default from the settings)")
+    args = parser.parse_args()
+    height, width = (int(v) for v in args.resolution.split("x"))
+    config = UniPR3DConfig(preset(args.size, lora_rank=args.lora_rank), HeadConfig())
+    model, variables = init_unipr3d(config, jax.random.key(0))
+    images = jax.random.uniform(jax.random.key(1), (args.batch, args.frames, height, width, 3), jnp.float32)
+    describe = jax.jit(model.apply)
+
+    start = time.perf_counter()
+    compiled = describe.lower(variables, images).compile()
+    compile_s = time.perf_counter() - start
+    compiled(variables, images).block_until_ready()  # warm-up
+    times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        compiled(variables, images).block_until_ready()
+        times.append(time.perf_counter() - start)
+    latency = statistics.median(times)
+    row = {
+        "backbone": args.size, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,
+        "lora_rank": args.lora_rank, "resolution": args.resolution, "frames": args.frames, "batch": args.batch,
+        "dtype": "float32", "compile_s": compile_s, "latency_ms": latency * 1e3,
+        "images_per_s": args.batch * args.frames / latency, "sequences_per_s": args.batch / latency,
+    }
+    name = args.name or f"descriptor_{args.size}_{args.resolution}_s{args.frames}_b{args.batch}"
+    report(name, [row], list(row))
+
+
+if __name__ == "__main__":
+    main()

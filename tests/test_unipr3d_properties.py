@@ -1,0 +1,124 @@
+"""Properties of the UniPR-3D descriptor on a small random model: padding, norms, frame order, LoRA, dropout."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, merge_lora, preset
+from unipr3d_jax.heads import SaladHead
+
+HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32, token_mid_dim=16,
+                   token_post_hidden_dim=16, token_dim=16)
+CONFIG = UniPR3DConfig(preset("tiny", lora_rank=4, lora_alpha=8.0, lora_dropout=0.1), HEADS)
+H, W = 42, 56  # 3 x 4 = 12 patches per frame, more than the 8 clusters
+OT = HEADS.num_clusters * HEADS.cluster_dim
+
+
+@pytest.fixture(scope="module")
+def model_and_variables():
+    model, variables = init_unipr3d(CONFIG, jax.random.key(0))
+    # Non-zero adapters (lora_B starts at zero), so that every LoRA path is exercised.
+    leaves, tree = jax.tree.flatten(variables["lora"])
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    variables = dict(variables, lora=jax.tree.unflatten(
+        tree, [jax.random.normal(k, x.shape) * 0.3 for k, x in zip(keys, leaves)]))
+    return model, variables
+
+
+@pytest.fixture(scope="module")
+def describe(model_and_variables):
+    model, variables = model_and_variables
+    return jax.jit(lambda images, mask=None: model.apply(variables, images, frame_mask=mask))
+
+
+def _images(batch, frames, seed=0):
+    return jax.random.uniform(jax.random.key(seed), (batch, frames, H, W, 3))
+
+
+def test_padding_invariance_for_mixed_lengths(describe):
+    lengths = [1, 3, 5]
+    sequences = [_images(1, n, seed=n) for n in lengths]
+    padded = jnp.concatenate([jnp.pad(s, ((0, 0), (0, 5 - s.shape[1]), (0, 0), (0, 0), (0, 0)),
+                                      constant_values=0.7) for s in sequences])
+    mask = jnp.arange(5)[None, :] < jnp.asarray(lengths)[:, None]
+    together = describe(padded, mask)
+    for i, sequence in enumerate(sequences):
+        np.testing.assert_allclose(together[i], describe(sequence)[0], atol=1e-5, rtol=0,
+                                   err_msg=f"sequence of {lengths[i]} frames")
+    unmasked = describe(padded, jnp.ones_like(mask))
+    assert np.abs(unmasked[0] - together[0]).max() > 1e-3  # the padding would matter without the mask
+
+
+def test_block_norms(describe):
+    descriptor = np.asarray(describe(_images(2, 4)))
+    m, t = HEADS.num_clusters, HEADS.token_dim
+    for start in (0, OT + t):  # geo patch OT, dino patch OT: feature-major (cluster_dim, clusters)
+        block = descriptor[:, start:start + OT].reshape(2, HEADS.cluster_dim, m)
+        np.testing.assert_allclose(np.linalg.norm(block, axis=1), 1.0, atol=1e-5)
+    for start in (OT, 2 * OT + t, 2 * OT + 2 * t):
+        np.testing.assert_allclose(np.linalg.norm(descriptor[:, start:start + t], axis=1), 1.0, atol=1e-5)
+    assert descriptor.shape == (2, CONFIG.descriptor_dim)
+    np.testing.assert_allclose(np.linalg.norm(descriptor, axis=1), np.sqrt(2 * m + 3), atol=1e-4)
+
+
+def test_frame_order(describe):
+    images = _images(2, 4, seed=3)
+    base = np.asarray(describe(images))
+    geo, dino = slice(0, OT + HEADS.token_dim), slice(OT + HEADS.token_dim, None)
+    new_anchor = np.asarray(describe(images[:, [2, 0, 3, 1]]))
+    np.testing.assert_allclose(new_anchor[:, dino], base[:, dino], atol=1e-5)  # per-frame encoder, order-free pooling
+    assert np.abs(new_anchor[:, geo] - base[:, geo]).max() > 1e-3  # the anchor frame changed
+    same_anchor = np.asarray(describe(images[:, [0, 3, 1, 2]]))
+    np.testing.assert_allclose(same_anchor, base, atol=1e-5)  # later frames share one slot and one position set
+
+
+def test_masked_first_frame(model_and_variables, describe):
+    model, variables = model_and_variables
+    mask = np.array([[True, True], [False, True]])
+    with pytest.raises(ValueError, match=r"sequence\(s\) \[1\] have their first frame masked"):
+        model.apply(variables, _images(2, 2), frame_mask=jnp.asarray(mask))
+    traced = np.asarray(describe(_images(2, 2), jnp.asarray(mask)))  # values unknown under jit: NaN, not a guess
+    assert np.isfinite(traced[0]).all() and np.isnan(traced[1]).all()
+
+
+def test_lora_merge_gives_the_same_descriptor(model_and_variables):
+    model, variables = model_and_variables
+    merged = merge_lora(model, variables)
+    assert "lora" not in merged
+    images = _images(2, 2, seed=5)
+    apply = jax.jit(model.apply)
+    np.testing.assert_allclose(apply(merged, images), apply(variables, images), atol=1e-5)
+    without = apply({"params": variables["params"]}, images)
+    assert np.abs(without - apply(variables, images)).max() > 1e-3
+    with pytest.raises(ValueError, match="nothing to merge"):
+        merge_lora(model, merged)
+
+
+def test_dropout_needs_an_rng_and_training_gradients_are_finite(model_and_variables):
+    model, variables = model_and_variables
+    images = _images(2, 2, seed=6)
+    with pytest.raises(Exception, match="dropout"):
+        model.apply(variables, images, deterministic=False)
+
+    def loss(trainable, rng):
+        out = model.apply({"params": trainable["params"], "lora": trainable["lora"]}, images, deterministic=False,
+                          rngs={"dropout": rng})
+        return jnp.sum(out * jnp.linspace(-1, 1, out.shape[-1]))
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    first, grads = value_and_grad(variables, jax.random.key(7))
+    assert value_and_grad(variables, jax.random.key(8))[0] != first
+    assert value_and_grad(variables, jax.random.key(7))[0] == first
+    flat = jax.tree.leaves(grads)
+    assert all(np.isfinite(g).all() for g in flat)
+    assert np.abs(grads["lora"]["aggregator"]["global_blocks_1"]["mlp"]["fc2"]["lora_A"]).max() > 0
+
+
+@pytest.mark.parametrize("scale", [1e4, -1e4, 1e-6])
+def test_heads_stay_finite_for_extreme_tokens(scale):
+    head = SaladHead(patch_start_idx=5, use_first_token=True, **vars(HEADS))
+    tokens = jax.random.normal(jax.random.key(9), (2, 2, 5 + 12, 24)) * scale
+    variables = head.init(jax.random.key(10), tokens)
+    out, grad = jax.jit(jax.value_and_grad(lambda t: head.apply(variables, t).sum()))(tokens)
+    assert np.isfinite(out) and np.isfinite(grad).all()
