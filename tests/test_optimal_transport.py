@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from unipr3d_jax.optimal_transport import dustbin_marginals, gem, l2_normalize, log_sinkhorn, matching_log_probs
+from unipr3d_jax.optimal_transport import (
+    dustbin_marginals,
+    gem,
+    l2_normalize,
+    log_sinkhorn,
+    matching_log_probs,
+    transport_aggregate,
+)
 
 BOUND = 2e-5
 
@@ -117,3 +124,10 @@ def test_masked_gem_is_the_gem_of_the_selected_tokens():
     ours = gem(x, 3.0, axis=1, mask=mask[:, :, None])
     np.testing.assert_allclose(ours[0], gem(x[0, mask[0]], 3.0, axis=0), atol=1e-7)
     np.testing.assert_allclose(ours[1], gem(x[1], 3.0, axis=0), atol=1e-7)
+
+
+def test_unipr3d_do_opt(heads_golden):
+    g = {k.removeprefix("do_opt."): v for k, v in heads_golden.items() if k.startswith("do_opt.")}
+    # The reference takes features (B, l, n) and scores (B, m, n); ours are token-major.
+    ours = transport_aggregate(g["features"].transpose(0, 2, 1), g["scores"].transpose(0, 2, 1), g["dust_bin"])
+    np.testing.assert_allclose(ours, g["output"], atol=BOUND, rtol=0)

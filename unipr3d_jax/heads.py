@@ -9,7 +9,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from unipr3d_jax.optimal_transport import gem, l2_normalize, matching_log_probs
+from unipr3d_jax.optimal_transport import gem, l2_normalize, transport_aggregate
 
 
 class TwoLayerMLP(nn.Module):
@@ -99,10 +99,7 @@ class SaladHead(nn.Module):
         scores = TwoLayerMLP(self.hidden_dim, self.num_clusters, self.dropout, name="patch_score")(
             patches, deterministic)  # (B, n, m)
         dust_bin = self.param("dust_bin", nn.initializers.constant(1.0), ())
-        log_p = matching_log_probs(scores.transpose(0, 2, 1), dust_bin, self.sinkhorn_iters, token_mask=token_mask)
-        assignment = jnp.exp(log_p[:, :-1])  # drop the dustbin row: (B, m, n); exactly 0 for masked tokens
-        aggregated = l2_normalize(jnp.einsum("bnl,bmn->blm", features, assignment), axis=1)
-        return aggregated.reshape(aggregated.shape[0], -1)  # feature-major: index feature * m + cluster
+        return transport_aggregate(features, scores, dust_bin, self.sinkhorn_iters, token_mask)
 
 
 def _per_token(frame_mask, tokens_per_frame: int):
