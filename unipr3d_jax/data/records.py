@@ -1,0 +1,60 @@
+"""The common record every evaluation reader returns."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+
+class DatasetError(ValueError):
+    """A dataset on disk that does not have the documented format; the message names the file and the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaceSet:
+    """Database and query items of one evaluation set, with the ground truth of the evaluated queries.
+
+    Every item is a tuple of image paths relative to `root`: one path for single-frame sets, L paths for
+    sequences, with the anchor (centre) frame first as the model expects. `positives[i]` holds the sorted
+    database indices that count as correct for `queries[i]`; it is None where the ground truth is hidden
+    (MSLS challenge). Readers drop queries without positives where the reference protocol does.
+    """
+
+    name: str
+    root: Path
+    database: tuple[tuple[str, ...], ...]
+    queries: tuple[tuple[str, ...], ...]
+    positives: tuple[np.ndarray, ...] | None
+
+    def __post_init__(self):
+        if self.positives is not None:
+            if len(self.positives) != len(self.queries):
+                raise DatasetError(f"{self.name}: {len(self.positives)} ground-truth entries for "
+                                   f"{len(self.queries)} queries")
+            for i, p in enumerate(self.positives):
+                if p.size and (p.min() < 0 or p.max() >= len(self.database)):
+                    raise DatasetError(f"{self.name}: query {i} lists database index {int(p.max())} outside "
+                                       f"[0, {len(self.database)})")
+        lengths = {len(item) for item in self.database + self.queries}
+        if len(lengths) > 1:
+            raise DatasetError(f"{self.name}: items of different lengths {sorted(lengths)}")
+
+    @property
+    def sequence_length(self) -> int:
+        return len(self.database[0]) if self.database else 0
+
+    def check_files(self) -> None:
+        """Raises naming every referenced image that is missing or outside the root."""
+        root = self.root.resolve()
+        bad = []
+        for item in self.database + self.queries:
+            for relative in item:
+                path = (root / relative).resolve()
+                if not path.is_relative_to(root):
+                    bad.append(f"{relative} (outside {root})")
+                elif not path.is_file():
+                    bad.append(f"{relative} (missing)")
+        if bad:
+            raise DatasetError(f"{self.name}: {len(bad)} image(s) under {root} cannot be used: {bad[:10]}")

@@ -1,0 +1,95 @@
+"""The "@" file-name format of gmberton's VPR-datasets-downloader (Tokyo 24/7, SF-XL, filtered Nordland).
+
+A name `@E@N@zone@letter@lat@lon@pano@tile@heading@pitch@roll@height@timestamp@note@.jpg` splits on "@" into 16
+fields: [1] UTM easting, [2] northing; filtered Nordland keeps its frame number in [7].
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from unipr3d_jax.data.geometry import lax_sequence_positives, radius_positives
+from unipr3d_jax.data.records import DatasetError, PlaceSet
+from unipr3d_jax.data.sequences import anchor_first, consecutive_windows
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+SF_XL_QUERIES = ("queries_v1", "queries_v2", "queries_night", "queries_occlusion")
+
+
+def list_images(root: Path, folder: str) -> list[str]:
+    """Images under root/folder, relative to root: the lines of `<folder>_images_paths.txt` when that file
+    exists next to the folder (SF-XL's database), else every image found recursively, sorted."""
+    directory = root / folder
+    listing = directory.parent / f"{directory.name}_images_paths.txt"
+    if listing.is_file():
+        lines = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
+        return [f"{folder}/{line}" for line in lines]
+    if not directory.is_dir():
+        raise DatasetError(f"{directory}: missing")
+    found = sorted(p for p in directory.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    if not found:
+        raise DatasetError(f"{directory}: no {'/'.join(IMAGE_SUFFIXES)} images")
+    return [p.relative_to(root).as_posix() for p in found]
+
+
+def name_fields(path: str) -> list[str]:
+    fields = Path(path).name.split("@")
+    if len(fields) != 16:
+        raise DatasetError(f"{path}: expected 15 '@' in the file name (16 fields), found {len(fields) - 1}")
+    return fields
+
+
+def utm_of(paths: list[str]) -> np.ndarray:
+    try:
+        return np.asarray([[float(f[1]), float(f[2])] for f in map(name_fields, paths)], np.float64).reshape(-1, 2)
+    except ValueError as error:
+        raise DatasetError(f"a file name's easting/northing fields are not numbers ({error})") from error
+
+
+def vg_places(root, database: str = "images/test/database", queries: str = "images/test/queries",
+              radius: float = 25.0, name: str | None = None) -> PlaceSet:
+    """Single-image set in the "@" format; every query is kept (one without positives counts as a miss)."""
+    root = Path(root)
+    db, q = list_images(root, database), list_images(root, queries)
+    positives = radius_positives(utm_of(db), utm_of(q), radius)
+    return PlaceSet(name or f"{root.name}:{queries}", root, tuple((p,) for p in db), tuple((p,) for p in q),
+                    tuple(positives))
+
+
+def tokyo247(root, radius: float = 25.0) -> PlaceSet:
+    return vg_places(root, radius=radius, name="tokyo247")
+
+
+def sf_xl(root, queries: str = "queries_v1", radius: float = 25.0) -> PlaceSet:
+    if queries not in SF_XL_QUERIES:
+        raise ValueError(f"SF-XL queries must be one of {SF_XL_QUERIES}, got {queries!r}")
+    return vg_places(root, "processed/test/database", f"processed/test/{queries}", radius, f"sf_xl:{queries}")
+
+
+def nordland_sequences(root, length: int = 5, radius: float = 25.0) -> PlaceSet:
+    """Filtered Nordland as sequences: frames ordered by the number in field [7], windows of consecutive
+    frames, lax positives at `radius` (25 dummy metres = 10 frames; UniPR-3D's nordland_seq_2 uses 5)."""
+    root = Path(root)
+    sides = []
+    for folder in ("images/test/database", "images/test/queries"):
+        paths = list_images(root, folder)
+        try:
+            paths.sort(key=lambda p: int(name_fields(p)[7]))
+        except ValueError as error:
+            raise DatasetError(f"{root / folder}: a file name has no frame number in field [7] ({error})") from error
+        numbers = [int(name_fields(p)[7]) for p in paths]
+        windows = consecutive_windows([0] * len(paths), numbers, length)
+        sides.append((paths, windows, utm_of(paths)))
+    (db_paths, db_windows, db_xy), (q_paths, q_windows, q_xy) = sides
+    return windows_to_places("nordland_seq", root, db_paths, db_windows, db_xy, q_paths, q_windows, q_xy, radius)
+
+
+def windows_to_places(name, root, db_paths, db_windows, db_xy, q_paths, q_windows, q_xy, radius) -> PlaceSet:
+    """A sequence set from frame windows; queries without positives are dropped (the sequence protocol)."""
+    positives = lax_sequence_positives(db_windows, q_windows, db_xy, q_xy, radius)
+    keep = [i for i, p in enumerate(positives) if p.size]
+    return PlaceSet(name, Path(root), tuple(tuple(db_paths[r] for r in anchor_first(w)) for w in db_windows),
+                    tuple(tuple(q_paths[r] for r in anchor_first(q_windows[i])) for i in keep),
+                    tuple(positives[i] for i in keep))
