@@ -1,8 +1,6 @@
 """Every dataset reader on a tiny fake copy in its real format; expected items and ground truth are written out
 by construction or computed by brute force over the fake metadata, not by the readers' code."""
 
-import pickle
-
 import numpy as np
 import pytest
 import scipy.io
@@ -306,7 +304,6 @@ def test_crafted_list_file_is_refused(tmp_path, capsys):
     assert "pwned" not in capsys.readouterr().out
     np.save(path, np.array([np.arange(3), np.arange(2)], dtype=object), allow_pickle=True)
     assert [a.tolist() for a in load_npy(path)] == [[0, 1, 2], [0, 1]]
-    pickle.dumps(0)  # the module stays importable alongside
 
 
 def test_place_set_checks(tmp_path):

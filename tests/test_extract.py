@@ -5,7 +5,7 @@ import numpy as np
 from unipr3d_jax import load_backbone
 from unipr3d_jax.demo import main as demo_main
 from unipr3d_jax.extract import main as extract_main
-from unipr3d_jax.images import load_image
+from unipr3d_jax.data.decode import load_image
 
 
 def test_demo_features_equal_a_direct_forward(tmp_path, fixtures_dir):
@@ -39,4 +39,4 @@ def test_extract_separate_frames_and_bad_files(tmp_path, fixtures_dir, capsys):
     (tmp_path / "broken.png").write_bytes(b"not an image")
     assert extract_main([str(tmp_path / "broken.png"), "--checkpoint", checkpoint, "--size", "28x28",
                          "--out", str(out)]) == 1
-    assert "broken.png: not a readable image file" in capsys.readouterr().err
+    assert "broken.png: not a decodable image" in capsys.readouterr().err

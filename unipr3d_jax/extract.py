@@ -15,7 +15,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unipr3d_jax.images import check_image_range, load_image
+from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.images import check_image_range
 from unipr3d_jax.loading import load_backbone
 
 

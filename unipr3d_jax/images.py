@@ -1,8 +1,6 @@
-"""Checks and loading for the images the backbone accepts: float32 (B, S, H, W, 3) in [0, 1]."""
+"""Checks for the images the backbone accepts: float32 (B, S, H, W, 3) in [0, 1]."""
 
 from __future__ import annotations
-
-import os
 
 import numpy as np
 
@@ -31,16 +29,3 @@ def check_image_range(images, name: str = "images") -> None:
     if images.size and (images.min() < 0.0 or images.max() > 1.0):
         raise ValueError(f"{name} values must lie in [0, 1], found [{images.min():.4g}, {images.max():.4g}]; "
                          "divide 8-bit images by 255")
-
-
-def load_image(path: str | os.PathLike, size_hw: tuple[int, int]) -> np.ndarray:
-    """Reads an image file as float32 RGB (H, W, 3) in [0, 1], resized to size_hw with area interpolation."""
-    import cv2
-
-    bgr = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: not a readable image file")
-    height, width = size_hw
-    if bgr.shape[:2] != (height, width):
-        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)
-    return (bgr[..., ::-1].astype(np.float32) / 255.0).copy()
