@@ -86,6 +86,39 @@ def folder_windows(folder: MSLSFolder, length: int, exclude_panos: bool) -> list
     return kept
 
 
+@dataclasses.dataclass(frozen=True)
+class _Side:
+    items: list[tuple[str, ...]]  # anchor-first frame paths
+    frames: list[list[int]]  # rows (offset over cities) of each window, in time order
+    xy: np.ndarray | None  # per row
+    night: list[bool]  # per window: any frame at night
+    sideways: list[bool]  # per window: any frame looking sideways
+
+
+def _gather(root: Path, cities, split: str, side: str, length: int, subtask: str, exclude_panos: bool) -> _Side:
+    items, frames, xy, night, sideways, offset = [], [], [], [], [], 0
+    with_positions = split == "train_val"
+    for city in cities:
+        folder = read_folder(root, f"{split}/{city}/{side}", subtask, with_positions)
+        for rows in folder_windows(folder, length, exclude_panos):
+            items.append(tuple(folder.path(r) for r in anchor_first(rows)))
+            frames.append([offset + r for r in rows])
+            if with_positions:
+                night.append(any(folder.night[r] for r in rows))
+                sideways.append(any(folder.sideways[r] for r in rows))
+        if with_positions:
+            xy.append(folder.xy)
+        offset += len(folder.keys)
+    return _Side(items, frames, np.concatenate(xy) if xy else None, night, sideways)
+
+
+def _check_arguments(split: str, subtask: str) -> None:
+    if split not in ("train_val", "test"):
+        raise ValueError(f"split must be 'train_val' or 'test', got {split!r}")
+    if subtask not in SUBTASKS:
+        raise ValueError(f"subtask must be one of {SUBTASKS}, got {subtask!r}")
+
+
 def msls_places(root, cities=VAL_CITIES, split: str = "train_val", length: int = 1, radius: float = 25.0,
                 subtask: str = "all", exclude_panos: bool = True) -> PlaceSet:
     """MSLS as an evaluation set (val: cities cph and sf, 25 m; UniPR-3D's sequence set uses length 5).
@@ -94,27 +127,44 @@ def msls_places(root, cities=VAL_CITIES, split: str = "train_val", length: int =
     positions: its ground truth is None (predictions go to the challenge server).
     """
     root = Path(root)
-    if split not in ("train_val", "test"):
-        raise ValueError(f"split must be 'train_val' or 'test', got {split!r}")
-    if subtask not in SUBTASKS:
-        raise ValueError(f"subtask must be one of {SUBTASKS}, got {subtask!r}")
-    with_positions = split == "train_val"
-    sides = {}
-    for side in ("database", "query"):
-        items, frames, xy, offset = [], [], [], 0
-        for city in cities:
-            folder = read_folder(root, f"{split}/{city}/{side}", subtask, with_positions)
-            for rows in folder_windows(folder, length, exclude_panos):
-                items.append(tuple(folder.path(r) for r in anchor_first(rows)))
-                frames.append([offset + r for r in rows])
-            if with_positions:
-                xy.append(folder.xy)
-            offset += len(folder.keys)
-        sides[side] = (items, frames, np.concatenate(xy) if xy else None)
-    (db_items, db_frames, db_xy), (q_items, q_frames, q_xy) = sides["database"], sides["query"]
+    _check_arguments(split, subtask)
+    db, q = (_gather(root, cities, split, side, length, subtask, exclude_panos) for side in ("database", "query"))
     name = f"msls_{split}_{'-'.join(cities)}_L{length}"
-    if not with_positions:
-        return PlaceSet(name, root, tuple(db_items), tuple(q_items), None)
-    positives = lax_sequence_positives(db_frames, q_frames, db_xy, q_xy, radius)
+    if split == "test":
+        return PlaceSet(name, root, tuple(db.items), tuple(q.items), None)
+    positives = lax_sequence_positives(db.frames, q.frames, db.xy, q.xy, radius)
     keep = [i for i, p in enumerate(positives) if p.size]
-    return PlaceSet(name, root, tuple(db_items), tuple(q_items[i] for i in keep), tuple(positives[i] for i in keep))
+    return PlaceSet(name, root, tuple(db.items), tuple(q.items[i] for i in keep), tuple(positives[i] for i in keep))
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceTrainingSet:
+    """MSLS training queries with their positives (within the positive radius, lax) and their non-negatives
+    (within the negative radius, lax): negatives are drawn from the database sequences outside the latter."""
+
+    places: PlaceSet
+    non_negatives: tuple[np.ndarray, ...]
+    weights: np.ndarray  # the reference's query sampling weights (boosts for night and sideways sequences)
+
+
+def msls_training_set(root, cities=TRAIN_CITIES, length: int = 5, positive_radius: float = 10.0,
+                      negative_radius: float = 25.0, subtask: str = "all",
+                      exclude_panos: bool = True) -> SequenceTrainingSet:
+    """The released multi-frame configuration: 5 frames, subtask "all" (applied to training cities too, as
+    UniPR-3D does), panoramas excluded, positives within 10 m and negatives beyond 25 m."""
+    root = Path(root)
+    _check_arguments("train_val", subtask)
+    db, q = (_gather(root, cities, "train_val", side, length, subtask, exclude_panos)
+             for side in ("database", "query"))
+    positives = lax_sequence_positives(db.frames, q.frames, db.xy, q.xy, positive_radius)
+    non_negatives = lax_sequence_positives(db.frames, q.frames, db.xy, q.xy, negative_radius)
+    keep = [i for i, p in enumerate(positives) if p.size]
+    night, sideways = np.asarray(q.night)[keep], np.asarray(q.sideways)[keep]
+    weights = np.ones(len(keep))
+    if night.any():
+        weights += night * len(keep) / night.sum()
+    if sideways.any():
+        weights += sideways * len(keep) / sideways.sum()
+    places = PlaceSet(f"msls_train_L{length}", root, tuple(db.items), tuple(q.items[i] for i in keep),
+                      tuple(positives[i] for i in keep))
+    return SequenceTrainingSet(places, tuple(non_negatives[i] for i in keep), weights)

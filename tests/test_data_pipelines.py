@@ -1,0 +1,125 @@
+"""Grain pipelines: padded evaluation batches, GSV-Cities place batches, MSLS training tuples, exact resumption."""
+
+import numpy as np
+import pytest
+
+from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
+from unipr3d_jax.data import DatasetError, PlaceSet
+from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.msls import msls_training_set
+from unipr3d_jax.data.pipelines import eval_stream, gsv_batches, msls_tuples, shard_for_process, to_iterator
+
+SIZE = (28, 42)
+
+
+@pytest.fixture(scope="module")
+def image_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("images")
+    for i in range(12):
+        write_jpeg(root / f"img{i:02d}.jpg", i)
+    return root
+
+
+def _take(iterator, n):
+    return [next(iterator) for _ in range(n)]
+
+
+def test_eval_stream_pads_the_last_batch(image_root):
+    items = tuple((f"img{i:02d}.jpg", f"img{i + 1:02d}.jpg") for i in range(5))
+    places = PlaceSet("pairs", image_root, items, items[:1], (np.array([0]),))
+    batches = list(eval_stream(places, "database", SIZE, batch_size=2))
+    assert len(batches) == 3 and all(b["images"].shape == (2, 2, *SIZE, 3) for b in batches)
+    assert [b["valid"].tolist() for b in batches] == [[True, True], [True, True], [True, False]]
+    assert [b["index"].tolist() for b in batches] == [[0, 1], [2, 3], [4, 0]]
+    np.testing.assert_array_equal(batches[1]["images"][1, 1], load_image(image_root / "img04.jpg", SIZE))
+    assert not batches[2]["images"][1].any()
+
+
+def test_sharding_splits_without_overlap(image_root):
+    items = tuple((f"img{i:02d}.jpg",) for i in range(7))
+    dataset = eval_stream(PlaceSet("x", image_root, items, items[:1], (np.array([0]),)), "database", SIZE, 1)
+    shards = [[int(b["index"][0]) for b in shard_for_process(dataset, i, 3)] for i in range(3)]
+    assert shards == [[0, 3, 6], [1, 4], [2, 5]]
+
+
+@pytest.fixture(scope="module")
+def gsv(image_root):
+    return {10: [f"img{i:02d}.jpg" for i in range(0, 4)], 20: [f"img{i:02d}.jpg" for i in range(4, 10)],
+            30: [f"img{i:02d}.jpg" for i in range(8, 12)], 40: [f"img{i:02d}.jpg" for i in range(0, 12, 2)]}
+
+
+def test_gsv_batches(image_root, gsv):
+    epoch = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3))
+    assert len(epoch) == 2 and epoch[0]["images"].shape == (2, 4, 1, *SIZE, 3)
+    labels = np.concatenate([b["labels"] for b in epoch])
+    assert sorted(labels[:, 0].tolist()) == [10, 20, 30, 40] and (labels == labels[:, :1]).all()
+    for batch in epoch:
+        for row, place in enumerate(batch["labels"][:, 0]):
+            images = {p: load_image(image_root / p, SIZE) for p in gsv[int(place)]}
+            drawn = [next(p for p, im in images.items() if np.array_equal(im, batch["images"][row, k, 0]))
+                     for k in range(4)]
+            assert len(set(drawn)) == 4  # without replacement, all from this place
+    again = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3))
+    np.testing.assert_array_equal(again[1]["images"], epoch[1]["images"])
+    other = np.concatenate([b["labels"][:, 0] for b in gsv_batches(gsv, image_root, SIZE, 2, seed=4)])
+    assert other.tolist() != labels[:, 0].tolist() or not np.array_equal(
+        list(gsv_batches(gsv, image_root, SIZE, 2, seed=4))[0]["images"], epoch[0]["images"])
+    with pytest.raises(ValueError, match="fewer than 5 images"):
+        gsv_batches(gsv, image_root, SIZE, 2, images_per_place=5)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_resumed_iterator_sees_the_same_batches(image_root, gsv, workers):
+    dataset = gsv_batches(gsv, image_root, SIZE, places_per_batch=1, seed=5).repeat(3)
+    iterator = to_iterator(dataset, workers=workers)
+    _take(iterator, 3)
+    state = iterator.get_state()
+    expected = _take(iterator, 4)
+    resumed = to_iterator(dataset, workers=workers)
+    resumed.set_state(state)
+    for a, b in zip(_take(resumed, 4), expected):
+        np.testing.assert_array_equal(a["images"], b["images"])
+        np.testing.assert_array_equal(a["labels"], b["labels"])
+
+
+@pytest.fixture(scope="module")
+def msls_train(tmp_path_factory):
+    root = tmp_path_factory.mktemp("msls_train")
+    db = [(f"S{k}", list(range(5)), [(100.0 * k + 2 * i, 0.0) for i in range(5)]) for k in range(12)]
+    queries = [(f"Q{k}", list(range(5)), [(100.0 * k + 2 * i + 3, 0.0) for i in range(5)]) for k in (0, 3, 6, 9)]
+    queries.append(("far", list(range(5)), [(5000.0 + i, 0.0) for i in range(5)]))
+    write_msls_folder(root / "train_val/trondheim/database", msls_rows(db), seed=11)
+    write_msls_folder(root / "train_val/trondheim/query", msls_rows(queries, night={0}, sideways={7}), seed=12)
+    return msls_training_set(root, ("trondheim",))
+
+
+def test_msls_training_set(msls_train):
+    places = msls_train.places
+    assert len(places.database) == 12 and len(places.queries) == 4  # the far query has no positive
+    assert [p.tolist() for p in places.positives] == [[0], [3], [6], [9]]
+    assert [n.tolist() for n in msls_train.non_negatives] == [[0], [3], [6], [9]]
+    # A night frame in query 0 and a sideways frame in query 1: each boost is N / (number of such queries).
+    np.testing.assert_allclose(msls_train.weights, [1 + 4, 1 + 4, 1, 1])
+
+
+def test_msls_tuples(msls_train):
+    dataset = msls_tuples(msls_train, SIZE, num_positives=2, num_negatives=8, queries_per_epoch=3, seed=1)
+    tuples = list(dataset)
+    assert len(tuples) == 3 and tuples[0]["images"].shape == (11, 5, *SIZE, 3)
+    places = msls_train.places
+    for t in tuples:
+        q = int(t["query"])
+        assert set(t["positives"].tolist()) <= set(places.positives[q].tolist())
+        assert not set(t["negatives"].tolist()) & set(msls_train.non_negatives[q].tolist())
+        assert len(set(t["negatives"].tolist())) == 8
+        anchors = [places.queries[q][0]] + [places.database[j][0] for j in (*t["positives"], *t["negatives"])]
+        for row, anchor in enumerate(anchors):  # the anchor (centre) frame stays first
+            np.testing.assert_array_equal(t["images"][row, 0], load_image(places.root / anchor, SIZE))
+    assert len({int(t["query"]) for t in tuples}) == 3
+    def epoch_queries(epoch):
+        return [int(t["query"]) for t in msls_tuples(msls_train, SIZE, 2, 8, queries_per_epoch=3, epoch=epoch, seed=1)]
+
+    assert epoch_queries(0) == [int(t["query"]) for t in tuples]
+    assert epoch_queries(1) != epoch_queries(0)
+    with pytest.raises(DatasetError, match="fewer than 12 database sequences"):
+        msls_tuples(msls_train, SIZE, num_negatives=12)

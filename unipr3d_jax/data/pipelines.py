@@ -1,0 +1,120 @@
+"""Grain pipelines: evaluation streams, GSV-Cities place batches and MSLS training tuples.
+
+Every pipeline is a `grain.MapDataset` (random access, deterministic given its seed), so a run can shard it by JAX
+process, decode with several worker processes (`to_iterator(..., workers=N)`), and checkpoint and restore its
+iterator with grain's own `get_state()` / `set_state()`: a resumed run sees exactly the batches it would have seen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import grain
+import jax
+import numpy as np
+
+from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.msls import SequenceTrainingSet
+from unipr3d_jax.data.records import DatasetError, PlaceSet
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadFrames:
+    """One item (a tuple of image paths relative to `root`) to float32 (S, H, W, 3) in [0, 1]."""
+
+    root: Path
+    size_hw: tuple[int, int]
+
+    def __call__(self, paths: Sequence[str]) -> np.ndarray:
+        return np.stack([load_image(self.root / p, self.size_hw) for p in paths])
+
+
+def pad_batch(elements: Sequence[dict], batch_size: int) -> dict:
+    """Stacks elements and pads to `batch_size` with zeros; `valid` marks the real rows."""
+    batch = {k: np.stack([e[k] for e in elements]) for k in elements[0]}
+    missing = batch_size - len(elements)
+    if missing:
+        batch = {k: np.concatenate([v, np.zeros((missing,) + v.shape[1:], v.dtype)]) for k, v in batch.items()}
+    batch["valid"] = np.arange(batch_size) < len(elements)
+    return batch
+
+
+def shard_for_process(dataset: grain.MapDataset, index: int | None = None, count: int | None = None):
+    """Process `index` of `count` (default: this JAX process of all) gets every count-th element."""
+    index = jax.process_index() if index is None else index
+    count = jax.process_count() if count is None else count
+    return dataset[index::count]
+
+
+def eval_stream(places: PlaceSet, part: str, size_hw: tuple[int, int], batch_size: int) -> grain.MapDataset:
+    """Batches {"images": (B, S, H, W, 3), "index": (B,), "valid": (B,)} of the database or the queries, in order;
+    the last batch is padded and its padding marked invalid, so every batch has one shape (one compilation)."""
+    if part not in ("database", "queries"):
+        raise ValueError(f"part must be 'database' or 'queries', got {part!r}")
+    items = list(getattr(places, part))
+    load = LoadFrames(places.root, tuple(size_hw))
+    dataset = grain.MapDataset.source(items).map_with_index(
+        lambda i, paths: {"images": load(paths), "index": np.int64(i)})
+    return dataset.batch(batch_size, batch_fn=lambda elements: pad_batch(elements, batch_size))
+
+
+def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], places_per_batch: int,
+                images_per_place: int = 4, seed: int = 0) -> grain.MapDataset:
+    """One epoch of {"images": (P, K, 1, H, W, 3), "labels": (P, K)}: places shuffled, K images drawn per place
+    without replacement (the reference's sampling), incomplete last batch dropped."""
+    short = [p for p, paths in places.items() if len(paths) < images_per_place]
+    if short:
+        raise ValueError(f"{len(short)} place(s) have fewer than {images_per_place} images, e.g. {short[:5]}")
+    load = LoadFrames(Path(root), tuple(size_hw))
+    ids = sorted(places)
+
+    def draw(place, rng: np.random.Generator):
+        chosen = rng.choice(len(places[place]), images_per_place, replace=False)
+        return {"images": np.stack([load([places[place][c]]) for c in sorted(chosen)]),
+                "labels": np.full(images_per_place, place, np.int64)}
+
+    dataset = grain.MapDataset.source(ids).shuffle(seed=seed).random_map(draw, seed=seed + 1)
+    return dataset.batch(places_per_batch, drop_remainder=True)
+
+
+def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positives: int = 2,
+                num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0,
+                seed: int = 0) -> grain.MapDataset:
+    """Training tuples {"images": (1 + nPos + nNeg, L, H, W, 3), "query", "positives", "negatives"} as the
+    released multi-frame configuration draws them: positives from the query's positive sequences (with
+    replacement only if there are too few), negatives uniformly from the database sequences outside its
+    non-negatives; every sequence keeps its anchor frame first and shuffles the others. Each epoch takes a fresh
+    random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch)."""
+    places, database = train.places, np.arange(len(train.places.database))
+    allowed = [np.setdiff1d(database, non_negative) for non_negative in train.non_negatives]
+    starved = [i for i, a in enumerate(allowed) if len(a) < num_negatives]
+    if starved:
+        raise DatasetError(f"{places.name}: {len(starved)} query sequence(s) have fewer than {num_negatives} "
+                           f"database sequences outside their negative radius, e.g. {starved[:5]}")
+    load = LoadFrames(places.root, tuple(size_hw))
+
+    def draw(query: int, rng: np.random.Generator):
+        positives = places.positives[query]
+        chosen = rng.choice(positives, num_positives, replace=len(positives) < num_positives)
+        negatives = rng.choice(allowed[query], num_negatives, replace=False)
+        items = [places.queries[query]] + [places.database[j] for j in (*chosen, *negatives)]
+        length = len(items[0])
+        frames = [[item[0], *(item[1:][k] for k in rng.permutation(length - 1))] for item in items]
+        return {"images": np.stack([load(f) for f in frames]), "query": np.int64(query),
+                "positives": chosen.astype(np.int64), "negatives": negatives.astype(np.int64)}
+
+    queries = grain.MapDataset.range(len(places.queries)).shuffle(seed=seed + 7919 * epoch)
+    if queries_per_epoch is not None:
+        queries = queries[:queries_per_epoch]
+    return queries.random_map(draw, seed=seed + 7919 * epoch + 1)
+
+
+def to_iterator(dataset: grain.MapDataset, workers: int = 0, prefetch: int = 2):
+    """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0."""
+    iterable = dataset.to_iter_dataset()
+    if workers > 0:
+        iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
+                                                                     per_worker_buffer_size=prefetch))
+    return iter(iterable)
