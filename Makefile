@@ -24,6 +24,7 @@ bench: $(VENV)/.installed
 	$(PY) benchmarks/descriptor.py --frames 1 --batch 4
 	$(PY) benchmarks/descriptor.py --frames 5 --batch 1
 	$(PY) benchmarks/sinkhorn.py
+	$(PY) benchmarks/input_pipeline.py
 
 clean:
 	rm -rf $(VENV) runs
