@@ -7,7 +7,8 @@ from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
 from unipr3d_jax.data import DatasetError, PlaceSet
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.data.msls import msls_training_set
-from unipr3d_jax.data.pipelines import eval_stream, gsv_batches, msls_tuples, shard_for_process, to_iterator
+from unipr3d_jax.data.pipelines import (eval_stream, gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
+                                        to_iterator)
 
 SIZE = (28, 42)
 
@@ -123,3 +124,18 @@ def test_msls_tuples(msls_train):
     assert epoch_queries(1) != epoch_queries(0)
     with pytest.raises(DatasetError, match="fewer than 12 database sequences"):
         msls_tuples(msls_train, SIZE, num_negatives=12)
+
+
+def test_mined_negatives(msls_train):
+    places = msls_train.places
+    rng = np.random.default_rng(0)
+    database = rng.normal(size=(len(places.database), 6))
+    queries = database[[0, 3, 6, 9]] + 0.01  # each query looks like its own positive
+    candidates = np.arange(12)
+    mined = mine_hard_negatives(msls_train, queries, candidates, database, num_negatives=3)
+    for q, row in enumerate(mined):
+        distances = ((database - queries[q]) ** 2).sum(-1)
+        expected = [j for j in np.argsort(distances) if j not in msls_train.non_negatives[q]][:3]
+        assert row.tolist() == expected and places.positives[q][0] not in row
+    tuples = list(msls_tuples(msls_train, SIZE, num_negatives=3, mined_negatives=mined))
+    assert all(t["negatives"].tolist() == mined[int(t["query"])].tolist() for t in tuples)

@@ -12,7 +12,7 @@ from unipr3d_jax.data.msls import msls_places
 from unipr3d_jax.data.pittsburgh import pittsburgh
 from unipr3d_jax.data.robotcar import robotcar_sequences
 from unipr3d_jax.data.safe_npy import load_npy
-from unipr3d_jax.data.salad_lists import LISTS, nordland, nordland_positives, pitts30k_test, sped
+from unipr3d_jax.data.salad_lists import LISTS, msls_val, nordland, nordland_positives, pitts30k_test, sped
 from unipr3d_jax.data.vg_format import nordland_sequences, sf_xl, tokyo247
 
 
@@ -236,6 +236,20 @@ def test_pitts30k_test_in_salad_order(tmp_path):
     assert [p for (p,) in places.database] == db
     for i in (0, 17, 6815):
         assert places.positives[i].tolist() == np.flatnonzero(np.linalg.norm(utm_db - utm_q[i], axis=1) <= 25).tolist()
+
+
+def test_msls_val_from_salads_lists(tmp_path):
+    """SALAD's 740 evaluated queries over a regenerated database of the size its indices need (cph 12,558 rows,
+    sf 6,305, with a panorama in cph that the regeneration must skip)."""
+    for city, count, seed in (("cph", 12559, 21), ("sf", 6305, 22)):
+        rows = msls_rows([(f"{city}-seq", list(range(count)), line(0, count))], pano={5} if city == "cph" else ())
+        write_msls_folder(tmp_path / f"train_val/{city}/database", rows, seed, image_size=(8, 8))
+    places = msls_val(tmp_path)
+    shipped = np.load(LISTS / "msls_val/msls_val_pIdx.npy", allow_pickle=True)
+    assert len(places.database) == 18863 and len(places.queries) == 740
+    assert places.queries[0] == ("train_val/cph/query/images/1RKCGBAWsZbi5dj3vR2mlw.jpg",)
+    assert all(a.tolist() == b.tolist() for a, b in zip(places.positives, shipped))
+    assert places.database[12557][0].split("/")[1] == "cph" and places.database[12558][0].split("/")[1] == "sf"
 
 
 # --------------------------------------------------------------------------------------- Nordland, SPED lists

@@ -29,7 +29,8 @@ def msls_key(rng) -> str:
     return "".join(rng.choice(alphabet, 22))
 
 
-def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions: bool = True) -> list[str]:
+def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions: bool = True,
+                      image_size=(48, 64)) -> list[str]:
     """rows: dicts with sequence, frame, x, y, pano, night, view, all; returns the keys in row order.
 
     The subtask columns are written in a shuffled order (readers must use names).
@@ -48,7 +49,7 @@ def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions:
         write_csv(folder / "raw.csv", ["key", "lon", "lat", "ca", "captured_at", "pano"],
                   [[k, 12.5, 55.6, 90.0, 1466159349000, r["pano"]] for k, r in zip(keys, rows)], index=True)
     for i, k in enumerate(keys):
-        write_jpeg(folder / "images" / f"{k}.jpg", seed * 1000 + i)
+        write_jpeg(folder / "images" / f"{k}.jpg", seed * 1000 + i, image_size)
     return keys
 
 

@@ -112,6 +112,13 @@ def _gather(root: Path, cities, split: str, side: str, length: int, subtask: str
     return _Side(items, frames, np.concatenate(xy) if xy else None, night, sideways)
 
 
+def database_items(root, cities, split: str, length: int = 1, subtask: str = "all",
+                   exclude_panos: bool = True) -> tuple[tuple[str, ...], ...]:
+    """The database items alone (anchor-first paths), in the order the evaluation sets use."""
+    _check_arguments(split, subtask)
+    return tuple(_gather(Path(root), cities, split, "database", length, subtask, exclude_panos).items)
+
+
 def _check_arguments(split: str, subtask: str) -> None:
     if split not in ("train_val", "test"):
         raise ValueError(f"split must be 'train_val' or 'test', got {split!r}")

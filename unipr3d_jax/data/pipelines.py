@@ -80,25 +80,31 @@ def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], pl
 
 
 def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positives: int = 2,
-                num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0,
-                seed: int = 0) -> grain.MapDataset:
+                num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0, seed: int = 0,
+                mined_negatives: np.ndarray | None = None) -> grain.MapDataset:
     """Training tuples {"images": (1 + nPos + nNeg, L, H, W, 3), "query", "positives", "negatives"} as the
     released multi-frame configuration draws them: positives from the query's positive sequences (with
     replacement only if there are too few), negatives uniformly from the database sequences outside its
     non-negatives; every sequence keeps its anchor frame first and shuffles the others. Each epoch takes a fresh
-    random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch)."""
+    random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch).
+
+    `mined_negatives` (queries, nNeg), e.g. from `mine_hard_negatives`, replaces the random negatives."""
     places, database = train.places, np.arange(len(train.places.database))
     allowed = [np.setdiff1d(database, non_negative) for non_negative in train.non_negatives]
     starved = [i for i, a in enumerate(allowed) if len(a) < num_negatives]
     if starved:
         raise DatasetError(f"{places.name}: {len(starved)} query sequence(s) have fewer than {num_negatives} "
                            f"database sequences outside their negative radius, e.g. {starved[:5]}")
+    if mined_negatives is not None and np.shape(mined_negatives) != (len(places.queries), num_negatives):
+        raise ValueError(f"mined_negatives must be (queries, num_negatives) = {(len(places.queries), num_negatives)}, "
+                         f"got {np.shape(mined_negatives)}")
     load = LoadFrames(places.root, tuple(size_hw))
 
     def draw(query: int, rng: np.random.Generator):
         positives = places.positives[query]
         chosen = rng.choice(positives, num_positives, replace=len(positives) < num_positives)
-        negatives = rng.choice(allowed[query], num_negatives, replace=False)
+        negatives = (rng.choice(allowed[query], num_negatives, replace=False) if mined_negatives is None
+                     else np.asarray(mined_negatives[query]))
         items = [places.queries[query]] + [places.database[j] for j in (*chosen, *negatives)]
         length = len(items[0])
         frames = [[item[0], *(item[1:][k] for k in rng.permutation(length - 1))] for item in items]
@@ -109,6 +115,23 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     if queries_per_epoch is not None:
         queries = queries[:queries_per_epoch]
     return queries.random_map(draw, seed=seed + 7919 * epoch + 1)
+
+
+def mine_hard_negatives(train: SequenceTrainingSet, query_descriptors: np.ndarray, candidates: np.ndarray,
+                        candidate_descriptors: np.ndarray, num_negatives: int = 8) -> np.ndarray:
+    """The offline variant's hook: for every query the `num_negatives` L2-nearest of a cached candidate pool of
+    database sequences (whose descriptors the trainer has just refreshed), skipping its non-negatives."""
+    candidates = np.asarray(candidates)
+    distances = ((query_descriptors[:, None, :] - candidate_descriptors[None, :, :]) ** 2).sum(-1)
+    mined = np.empty((len(query_descriptors), num_negatives), np.int64)
+    for q, row in enumerate(distances):
+        order = candidates[np.argsort(row, kind="stable")]
+        usable = order[~np.isin(order, train.non_negatives[q])]
+        if len(usable) < num_negatives:
+            raise ValueError(f"query {q}: only {len(usable)} candidates lie outside its negative radius; "
+                             f"enlarge the pool")
+        mined[q] = usable[:num_negatives]
+    return mined
 
 
 def to_iterator(dataset: grain.MapDataset, workers: int = 0, prefetch: int = 2):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from unipr3d_jax.data.geometry import radius_positives
-from unipr3d_jax.data.msls import VAL_CITIES, msls_places
+from unipr3d_jax.data.msls import VAL_CITIES, database_items
 from unipr3d_jax.data.pittsburgh import read_db_struct
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.data.safe_npy import load_npy
@@ -62,7 +62,7 @@ def msls_val(root) -> PlaceSet:
     """MSLS val, single images: SALAD's 740 evaluated queries and their positives, over the database list
     regenerated from the raw CSVs (cph then sf, panoramas excluded)."""
     root = Path(root)
-    database = msls_places(root, VAL_CITIES, length=1).database
+    database = database_items(root, VAL_CITIES, "train_val", length=1)
     queries = _list("msls_val", "msls_val_qImages.npy")[_list("msls_val", "msls_val_qIdx.npy")]
     positives = tuple(np.asarray(p, np.int64) for p in _list("msls_val", "msls_val_pIdx.npy"))
     return PlaceSet("msls_val", root, database, _singles(queries), positives)
