@@ -2,31 +2,18 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from unipr3d_jax.data.synthetic import random_key, write_csv
 
 
 def write_jpeg(path: Path, seed: int, size_hw=(48, 64)) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     pixels = np.random.default_rng(seed).integers(0, 256, size_hw + (3,), dtype=np.uint8)
     assert cv2.imwrite(str(path), pixels)
-
-
-def write_csv(path: Path, header: list[str], rows: list[list], index: bool = False) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(([""] if index else []) + header)
-        for i, row in enumerate(rows):
-            writer.writerow(([i] if index else []) + list(row))
-
-
-def msls_key(rng) -> str:
-    alphabet = np.array(list("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_"))
-    return "".join(rng.choice(alphabet, 22))
 
 
 def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions: bool = True,
@@ -36,18 +23,18 @@ def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions:
     The subtask columns are written in a shuffled order (readers must use names).
     """
     rng = np.random.default_rng(seed)
-    keys = [msls_key(rng) for _ in rows]
+    keys = [random_key(rng) for _ in rows]
     write_csv(folder / "seq_info.csv", ["key", "sequence_key", "frame_number"],
-              [[k, r["sequence"], r["frame"]] for k, r in zip(keys, rows)], index=True)
+              [[k, r["sequence"], r["frame"]] for k, r in zip(keys, rows)], True)
     subtasks = ["n2d", "all", "s2w", "w2s", "o2n", "n2o", "d2n"]
     write_csv(folder / "subtask_index.csv", ["key", *subtasks],
-              [[k, *(r["all"] if s == "all" else False for s in subtasks)] for k, r in zip(keys, rows)], index=True)
+              [[k, *(r["all"] if s == "all" else False for s in subtasks)] for k, r in zip(keys, rows)], True)
     if with_positions:
         write_csv(folder / "postprocessed.csv",
                   ["key", "easting", "northing", "unique_cluster", "control_panel", "night", "view_direction"],
-                  [[k, r["x"], r["y"], 0, False, r["night"], r["view"]] for k, r in zip(keys, rows)], index=True)
+                  [[k, r["x"], r["y"], 0, False, r["night"], r["view"]] for k, r in zip(keys, rows)], True)
         write_csv(folder / "raw.csv", ["key", "lon", "lat", "ca", "captured_at", "pano"],
-                  [[k, 12.5, 55.6, 90.0, 1466159349000, r["pano"]] for k, r in zip(keys, rows)], index=True)
+                  [[k, 12.5, 55.6, 90.0, 1466159349000, r["pano"]] for k, r in zip(keys, rows)], True)
     for i, k in enumerate(keys):
         write_jpeg(folder / "images" / f"{k}.jpg", seed * 1000 + i, image_size)
     return keys

@@ -57,7 +57,7 @@ class Street:
     signs: tuple[np.ndarray, np.ndarray]  # (buildings, 3) shop-sign colour, or -1 for none
 
     @classmethod
-    def random(cls, length: float, seed: int) -> "Street":
+    def random(cls, length: float, seed: int) -> Street:
         rng = np.random.default_rng(seed)
         sides = []
         for _ in range(2):
@@ -180,7 +180,8 @@ def render_views(views: list[View], streets: list[Street], size_hw, workers: int
             pass
 
 
-def _key(rng) -> str:
+def random_key(rng) -> str:
+    """A 22-character Mapillary-like id."""
     alphabet = list("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
     return "".join(rng.choice(alphabet, 22))
 
@@ -190,7 +191,8 @@ def _utm(city: int, x: float) -> tuple[float, float]:
     return 500000.0 + 10000.0 * city + x, 6000000.0
 
 
-def _write_csv(path: Path, header: list[str], rows: list[list], index: bool) -> None:
+def write_csv(path: Path, header: list[str], rows: list[list], index: bool = False) -> None:
+    """A CSV with a header; `index` adds the unnamed leading row-number column MSLS files have."""
     import csv
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -225,8 +227,8 @@ def write_msls(out: Path, cities=("trondheim", "london", "cph", "sf"), frames: i
                                                  (0.6, 5.0))):
             folder = out / "train_val" / city / side
             traversal = _traversal(rng, frames, start, spacing, conditions, sequence_length, *jitter)
-            sequence_keys = [_key(rng) for _ in range(frames // sequence_length + 1)]
-            keys = [_key(rng) for _ in traversal]
+            sequence_keys = [random_key(rng) for _ in range(frames // sequence_length + 1)]
+            keys = [random_key(rng) for _ in traversal]
             seq_rows, post_rows, raw_rows, subtask_rows = [], [], [], []
             for key, (x, condition, lateral, yaw, sequence) in zip(keys, traversal):
                 east, north = _utm(c, x)
@@ -237,11 +239,11 @@ def write_msls(out: Path, cities=("trondheim", "london", "cph", "sf"), frames: i
                                  1466159349000 + 1000 * len(raw_rows), False])
                 subtask_rows.append([key, *(name == "all" for name in SUBTASKS)])
                 views.append(View(folder / "images" / f"{key}.jpg", c, x, condition, lateral, yaw, len(views)))
-            _write_csv(folder / "seq_info.csv", ["key", "sequence_key", "frame_number"], seq_rows, index=True)
-            _write_csv(folder / "postprocessed.csv", ["key", "easting", "northing", "unique_cluster",
+            write_csv(folder / "seq_info.csv", ["key", "sequence_key", "frame_number"], seq_rows, index=True)
+            write_csv(folder / "postprocessed.csv", ["key", "easting", "northing", "unique_cluster",
                                                       "control_panel", "night", "view_direction"], post_rows, True)
-            _write_csv(folder / "raw.csv", ["key", "lon", "lat", "ca", "captured_at", "pano"], raw_rows, True)
-            _write_csv(folder / "subtask_index.csv", ["key", *SUBTASKS], subtask_rows, True)
+            write_csv(folder / "raw.csv", ["key", "lon", "lat", "ca", "captured_at", "pano"], raw_rows, True)
+            write_csv(folder / "subtask_index.csv", ["key", *SUBTASKS], subtask_rows, True)
     render_views(views, streets, size_hw, workers)
 
 
@@ -262,12 +264,12 @@ def write_gsv_cities(out: Path, cities=("Bangkok", "London"), places: int = 20, 
                 east, north = _utm(c, x)
                 lat, lon = round(north / 111000.0, 6), round(east / 70000.0, 7)
                 row = [place, 2010 + k, 1 + (place + k) % 12, int(rng.integers(0, 360)), city, lat, lon,
-                       _key(rng)]
+                       random_key(rng)]
                 rows.append([*row[:5], repr(lat), repr(lon), row[7]])
                 views.append(View(out / "Images" / city / image_name(city, *row[:4], lat, lon, row[7]), c, x,
                                   names[(place + k) % len(names)], rng.uniform(-1, 1), rng.uniform(-10, 10),
                                   len(views)))
-        _write_csv(out / "Dataframes" / f"{city}.csv", list(COLUMNS), rows, index=False)
+        write_csv(out / "Dataframes" / f"{city}.csv", list(COLUMNS), rows, index=False)
     render_views(views, streets, size_hw, workers)
 
 
@@ -284,7 +286,7 @@ def write_vg(out: Path, database: int = 100, queries: int = 30, spacing: float =
         for i in range(count):
             x = offset + step * i
             east, north = _utm(0, x)
-            name = f"@{east:010.2f}@{north:010.2f}@33@U@055.00000@0010.00000@{_key(rng)}@@@@@@@@.jpg"
+            name = f"@{east:010.2f}@{north:010.2f}@33@U@055.00000@0010.00000@{random_key(rng)}@@@@@@@@.jpg"
             views.append(View(out / "images" / "test" / folder / name, 0, x, conditions[i % len(conditions)],
                               rng.uniform(-0.5, 0.5), rng.uniform(-5, 5), len(views)))
     render_views(views, streets, size_hw, workers)
