@@ -50,7 +50,7 @@ def gsv(image_root):
 
 
 def test_gsv_batches(image_root, gsv):
-    epoch = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3))
+    epoch = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3, augment=False))
     assert len(epoch) == 2 and epoch[0]["images"].shape == (2, 4, 1, *SIZE, 3)
     labels = np.concatenate([b["labels"] for b in epoch])
     assert sorted(labels[:, 0].tolist()) == [10, 20, 30, 40] and (labels == labels[:, :1]).all()
@@ -60,13 +60,20 @@ def test_gsv_batches(image_root, gsv):
             drawn = [next(p for p, im in images.items() if np.array_equal(im, batch["images"][row, k, 0]))
                      for k in range(4)]
             assert len(set(drawn)) == 4  # without replacement, all from this place
-    again = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3))
+    again = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3, augment=False))
     np.testing.assert_array_equal(again[1]["images"], epoch[1]["images"])
     other = np.concatenate([b["labels"][:, 0] for b in gsv_batches(gsv, image_root, SIZE, 2, seed=4)])
-    assert other.tolist() != labels[:, 0].tolist() or not np.array_equal(
-        list(gsv_batches(gsv, image_root, SIZE, 2, seed=4))[0]["images"], epoch[0]["images"])
+    assert other.tolist() != labels[:, 0].tolist()
     with pytest.raises(ValueError, match="fewer than 5 images"):
         gsv_batches(gsv, image_root, SIZE, 2, images_per_place=5)
+
+
+def test_training_augmentation_is_drawn_per_image_and_reproducible(image_root, gsv):
+    plain = list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3, augment=False))[0]["images"]
+    augmented = [list(gsv_batches(gsv, image_root, SIZE, places_per_batch=2, seed=3))[0]["images"] for _ in range(2)]
+    np.testing.assert_array_equal(augmented[0], augmented[1])
+    changed = [not np.array_equal(a, p) for a, p in zip(augmented[0].reshape(8, -1), plain.reshape(8, -1))]
+    assert sum(changed) >= 6
 
 
 @pytest.mark.parametrize("workers", [0, 2])
@@ -104,7 +111,8 @@ def test_msls_training_set(msls_train):
 
 
 def test_msls_tuples(msls_train):
-    dataset = msls_tuples(msls_train, SIZE, num_positives=2, num_negatives=8, queries_per_epoch=3, seed=1)
+    dataset = msls_tuples(msls_train, SIZE, num_positives=2, num_negatives=8, queries_per_epoch=3, seed=1,
+                          augment=False)
     tuples = list(dataset)
     assert len(tuples) == 3 and tuples[0]["images"].shape == (11, 5, *SIZE, 3)
     places = msls_train.places

@@ -80,10 +80,18 @@ def resize_like_pil(rgb: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     return x.reshape(height, width, 3).astype(np.uint8)
 
 
-def load_image(path: str | os.PathLike, size_hw: tuple[int, int], patch_size: int = 14) -> np.ndarray:
-    """float32 RGB (H, W, 3) in [0, 1] at size_hw (each a multiple of `patch_size`)."""
+def load_rgb(path: str | os.PathLike, size_hw: tuple[int, int], patch_size: int = 14) -> np.ndarray:
+    """uint8 RGB (H, W, 3) at size_hw (each a multiple of `patch_size`)."""
     height, width = size_hw
     if height % patch_size or width % patch_size or min(height, width) < patch_size:
         raise ValueError(f"image size {height}x{width} must be positive multiples of the patch size {patch_size}")
-    rgb = read_rgb(path, min_side=patch_size)
-    return resize_like_pil(rgb, size_hw).astype(np.float32) / np.float32(255)
+    return resize_like_pil(read_rgb(path, min_side=patch_size), size_hw)
+
+
+def to_unit_float(rgb: np.ndarray) -> np.ndarray:
+    return rgb.astype(np.float32) / np.float32(255)
+
+
+def load_image(path: str | os.PathLike, size_hw: tuple[int, int], patch_size: int = 14) -> np.ndarray:
+    """float32 RGB (H, W, 3) in [0, 1] at size_hw (each a multiple of `patch_size`)."""
+    return to_unit_float(load_rgb(path, size_hw, patch_size))

@@ -15,20 +15,27 @@ import grain
 import jax
 import numpy as np
 
-from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.augment import rand_augment
+from unipr3d_jax.data.decode import load_rgb, to_unit_float
 from unipr3d_jax.data.msls import SequenceTrainingSet
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 
 
 @dataclasses.dataclass(frozen=True)
 class LoadFrames:
-    """One item (a tuple of image paths relative to `root`) to float32 (S, H, W, 3) in [0, 1]."""
+    """One item (a tuple of image paths relative to `root`) to float32 (S, H, W, 3) in [0, 1]; with `augment`,
+    RandAugment (3 operations) is drawn independently for every frame from `rng`, after resizing as the
+    reference does."""
 
     root: Path
     size_hw: tuple[int, int]
+    augment: bool = False
 
-    def __call__(self, paths: Sequence[str]) -> np.ndarray:
-        return np.stack([load_image(self.root / p, self.size_hw) for p in paths])
+    def __call__(self, paths: Sequence[str], rng: np.random.Generator | None = None) -> np.ndarray:
+        frames = [load_rgb(self.root / p, self.size_hw) for p in paths]
+        if self.augment:
+            frames = [rand_augment(f, rng) for f in frames]
+        return np.stack([to_unit_float(f) for f in frames])
 
 
 def pad_batch(elements: Sequence[dict], batch_size: int) -> dict:
@@ -61,18 +68,18 @@ def eval_stream(places: PlaceSet, part: str, size_hw: tuple[int, int], batch_siz
 
 
 def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], places_per_batch: int,
-                images_per_place: int = 4, seed: int = 0) -> grain.MapDataset:
+                images_per_place: int = 4, seed: int = 0, augment: bool = True) -> grain.MapDataset:
     """One epoch of {"images": (P, K, 1, H, W, 3), "labels": (P, K)}: places shuffled, K images drawn per place
-    without replacement (the reference's sampling), incomplete last batch dropped."""
+    without replacement (the reference's sampling), RandAugment per image, incomplete last batch dropped."""
     short = [p for p, paths in places.items() if len(paths) < images_per_place]
     if short:
         raise ValueError(f"{len(short)} place(s) have fewer than {images_per_place} images, e.g. {short[:5]}")
-    load = LoadFrames(Path(root), tuple(size_hw))
+    load = LoadFrames(Path(root), tuple(size_hw), augment)
     ids = sorted(places)
 
     def draw(place, rng: np.random.Generator):
         chosen = rng.choice(len(places[place]), images_per_place, replace=False)
-        return {"images": np.stack([load([places[place][c]]) for c in sorted(chosen)]),
+        return {"images": np.stack([load([places[place][c]], rng) for c in sorted(chosen)]),
                 "labels": np.full(images_per_place, place, np.int64)}
 
     dataset = grain.MapDataset.source(ids).shuffle(seed=seed).random_map(draw, seed=seed + 1)
@@ -81,11 +88,12 @@ def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], pl
 
 def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positives: int = 2,
                 num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0, seed: int = 0,
-                mined_negatives: np.ndarray | None = None) -> grain.MapDataset:
+                mined_negatives: np.ndarray | None = None, augment: bool = True) -> grain.MapDataset:
     """Training tuples {"images": (1 + nPos + nNeg, L, H, W, 3), "query", "positives", "negatives"} as the
     released multi-frame configuration draws them: positives from the query's positive sequences (with
     replacement only if there are too few), negatives uniformly from the database sequences outside its
-    non-negatives; every sequence keeps its anchor frame first and shuffles the others. Each epoch takes a fresh
+    non-negatives; every sequence keeps its anchor frame first and shuffles the others, and every frame gets its
+    own RandAugment draw. Each epoch takes a fresh
     random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch).
 
     `mined_negatives` (queries, nNeg), e.g. from `mine_hard_negatives`, replaces the random negatives."""
@@ -98,7 +106,7 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     if mined_negatives is not None and np.shape(mined_negatives) != (len(places.queries), num_negatives):
         raise ValueError(f"mined_negatives must be (queries, num_negatives) = {(len(places.queries), num_negatives)}, "
                          f"got {np.shape(mined_negatives)}")
-    load = LoadFrames(places.root, tuple(size_hw))
+    load = LoadFrames(places.root, tuple(size_hw), augment)
 
     def draw(query: int, rng: np.random.Generator):
         positives = places.positives[query]
@@ -108,7 +116,7 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
         items = [places.queries[query]] + [places.database[j] for j in (*chosen, *negatives)]
         length = len(items[0])
         frames = [[item[0], *(item[1:][k] for k in rng.permutation(length - 1))] for item in items]
-        return {"images": np.stack([load(f) for f in frames]), "query": np.int64(query),
+        return {"images": np.stack([load(f, rng) for f in frames]), "query": np.int64(query),
                 "positives": chosen.astype(np.int64), "negatives": negatives.astype(np.int64)}
 
     queries = grain.MapDataset.range(len(places.queries)).shuffle(seed=seed + 7919 * epoch)
