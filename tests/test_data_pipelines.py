@@ -147,3 +147,21 @@ def test_mined_negatives(msls_train):
         assert row.tolist() == expected and places.positives[q][0] not in row
     tuples = list(msls_tuples(msls_train, SIZE, num_negatives=3, mined_negatives=mined))
     assert all(t["negatives"].tolist() == mined[int(t["query"])].tolist() for t in tuples)
+
+
+def test_bad_training_images_raise_or_are_skipped_and_counted(tmp_path, gsv, image_root, caplog):
+    import shutil
+
+    for name in {p for paths in gsv.values() for p in paths}:
+        shutil.copy(image_root / name, tmp_path / name)
+    (tmp_path / "img11.jpg").write_bytes((image_root / "img11.jpg").read_bytes()[:200])  # only place 30 has it
+    with pytest.raises(DatasetError, match="img11.jpg: truncated JPEG"):
+        list(gsv_batches(gsv, tmp_path, SIZE, places_per_batch=1, seed=0))
+    with caplog.at_level("WARNING"):
+        batches = list(to_iterator(gsv_batches(gsv, tmp_path, SIZE, places_per_batch=1, seed=0,
+                                               on_bad_image="skip")))
+    assert sorted(int(b["labels"][0, 0]) for b in batches) == [10, 20, 40]
+    [skipped] = [r.getMessage() for r in caplog.records if "skipped a training sample" in r.getMessage()]
+    assert "img11.jpg: truncated JPEG" in skipped and "so far in this process" in skipped
+    with pytest.raises(ValueError, match="on_bad_image must be one of"):
+        gsv_batches(gsv, tmp_path, SIZE, 1, on_bad_image="substitute")

@@ -8,7 +8,8 @@ iterator with grain's own `get_state()` / `set_state()`: a resumed run sees exac
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import grain
@@ -36,6 +37,30 @@ class LoadFrames:
         if self.augment:
             frames = [rand_augment(f, rng) for f in frames]
         return np.stack([to_unit_float(f) for f in frames])
+
+
+BAD_IMAGE_POLICIES = ("raise", "skip")
+_skipped = 0
+
+
+def skipping_bad_images(draw: Callable, policy: str) -> Callable:
+    """`draw` as is ("raise"), or returning None for a sample whose image cannot be used ("skip"), after logging
+    the file, the reason and this process's running count. Never substitutes an image."""
+    if policy not in BAD_IMAGE_POLICIES:
+        raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {policy!r}")
+    if policy == "raise":
+        return draw
+
+    def guarded(*args):
+        global _skipped
+        try:
+            return draw(*args)
+        except DatasetError as error:
+            _skipped += 1
+            logging.warning("skipped a training sample (%d skipped so far in this process): %s", _skipped, error)
+            return None
+
+    return guarded
 
 
 def pad_batch(elements: Sequence[dict], batch_size: int) -> dict:
@@ -68,9 +93,12 @@ def eval_stream(places: PlaceSet, part: str, size_hw: tuple[int, int], batch_siz
 
 
 def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], places_per_batch: int,
-                images_per_place: int = 4, seed: int = 0, augment: bool = True) -> grain.MapDataset:
+                images_per_place: int = 4, seed: int = 0, augment: bool = True, on_bad_image: str = "raise"):
     """One epoch of {"images": (P, K, 1, H, W, 3), "labels": (P, K)}: places shuffled, K images drawn per place
-    without replacement (the reference's sampling), RandAugment per image, incomplete last batch dropped."""
+    without replacement (the reference's sampling), RandAugment per image, incomplete last batch dropped.
+
+    A place with an unreadable image raises, or with on_bad_image="skip" is left out (logged and counted); the
+    result is then an IterDataset, since batches no longer map to fixed positions."""
     short = [p for p, paths in places.items() if len(paths) < images_per_place]
     if short:
         raise ValueError(f"{len(short)} place(s) have fewer than {images_per_place} images, e.g. {short[:5]}")
@@ -82,13 +110,16 @@ def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], pl
         return {"images": np.stack([load([places[place][c]], rng) for c in sorted(chosen)]),
                 "labels": np.full(images_per_place, place, np.int64)}
 
-    dataset = grain.MapDataset.source(ids).shuffle(seed=seed).random_map(draw, seed=seed + 1)
+    dataset = grain.MapDataset.source(ids).shuffle(seed=seed).random_map(skipping_bad_images(draw, on_bad_image),
+                                                                         seed=seed + 1)
+    if on_bad_image == "skip":
+        dataset = dataset.to_iter_dataset().filter(lambda sample: sample is not None)
     return dataset.batch(places_per_batch, drop_remainder=True)
 
 
 def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positives: int = 2,
                 num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0, seed: int = 0,
-                mined_negatives: np.ndarray | None = None, augment: bool = True) -> grain.MapDataset:
+                mined_negatives: np.ndarray | None = None, augment: bool = True, on_bad_image: str = "raise"):
     """Training tuples {"images": (1 + nPos + nNeg, L, H, W, 3), "query", "positives", "negatives"} as the
     released multi-frame configuration draws them: positives from the query's positive sequences (with
     replacement only if there are too few), negatives uniformly from the database sequences outside its
@@ -96,7 +127,8 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     own RandAugment draw. Each epoch takes a fresh
     random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch).
 
-    `mined_negatives` (queries, nNeg), e.g. from `mine_hard_negatives`, replaces the random negatives."""
+    `mined_negatives` (queries, nNeg), e.g. from `mine_hard_negatives`, replaces the random negatives.
+    on_bad_image="skip" leaves out tuples with an unreadable image (logged and counted; an IterDataset results)."""
     places, database = train.places, np.arange(len(train.places.database))
     allowed = [np.setdiff1d(database, non_negative) for non_negative in train.non_negatives]
     starved = [i for i, a in enumerate(allowed) if len(a) < num_negatives]
@@ -122,7 +154,8 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     queries = grain.MapDataset.range(len(places.queries)).shuffle(seed=seed + 7919 * epoch)
     if queries_per_epoch is not None:
         queries = queries[:queries_per_epoch]
-    return queries.random_map(draw, seed=seed + 7919 * epoch + 1)
+    tuples = queries.random_map(skipping_bad_images(draw, on_bad_image), seed=seed + 7919 * epoch + 1)
+    return tuples.to_iter_dataset().filter(lambda t: t is not None) if on_bad_image == "skip" else tuples
 
 
 def mine_hard_negatives(train: SequenceTrainingSet, query_descriptors: np.ndarray, candidates: np.ndarray,
@@ -142,9 +175,9 @@ def mine_hard_negatives(train: SequenceTrainingSet, query_descriptors: np.ndarra
     return mined
 
 
-def to_iterator(dataset: grain.MapDataset, workers: int = 0, prefetch: int = 2):
+def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0, prefetch: int = 2):
     """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0."""
-    iterable = dataset.to_iter_dataset()
+    iterable = dataset.to_iter_dataset() if isinstance(dataset, grain.MapDataset) else dataset
     if workers > 0:
         iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
                                                                      per_worker_buffer_size=prefetch))
