@@ -1,0 +1,26 @@
+"""Evaluation settings: `python eval.py --config configs/eval.py:msls_val,nordland --config.checkpoint=...`.
+
+The part after the colon lists the datasets (names in unipr3d_jax.evaluation.DATASET_FOLDERS).
+"""
+
+from ml_collections import config_dict
+
+
+def get_config(datasets: str = "msls_val"):
+    config = config_dict.ConfigDict()
+    config.datasets = datasets
+    config.checkpoint = ""  # converted directory, or a reference .ckpt / .pt / .safetensors
+    config.stored_lora = "apply"  # what the reference evaluation computes (see README, the stored-LoRA trap)
+    config.data_root = ""  # parent of the dataset folders (msls/, pittsburgh/, nordland/, ...)
+    config.workdir = "runs/eval"
+    config.descriptors = ""  # an .npz with `database` and `queries`: score them without a model or images
+    config.image_size = (392, 518)
+    config.batch_size = 8
+    config.workers = 0  # decoding processes; 0 uses grain's read-ahead threads only
+    config.sequence_length = 5
+    config.sequence_lengths = ()  # e.g. (3, 5, 10, 15): the paper's sweep over test-time sequence lengths
+    config.ks = (1, 5, 10)
+    config.top_k = 25  # predictions saved per query (and written to the MSLS challenge submission)
+    config.chunk_size = 65536  # database descriptors searched at a time
+    config.store_dtype = "float32"  # database descriptors on disk: float32 or float16
+    return config

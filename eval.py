@@ -1,0 +1,81 @@
+"""Recall@k of a UniPR-3D model (or of precomputed descriptors) on the standard place-recognition benchmarks.
+
+    python eval.py --config configs/eval.py:msls_val,nordland --config.checkpoint=converted/unipr3d \
+        --config.data_root=/data --config.workdir=runs/eval
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from absl import app
+from ml_collections import config_flags
+
+from unipr3d_jax.evaluation import (SEQUENCE_DATASETS, compute_descriptors, evaluate, format_table, load_dataset,
+                                    save_results, write_challenge_submission)
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/eval.py", "evaluation settings")
+
+
+def _runs(config):
+    """(result name, dataset name, sequence length) for every evaluation to run."""
+    for name in [n.strip() for n in config.datasets.split(",") if n.strip()]:
+        lengths = tuple(config.sequence_lengths) if name in SEQUENCE_DATASETS and config.sequence_lengths else (
+            config.sequence_length,)
+        for length in lengths:
+            yield (f"{name}@{length}" if len(lengths) > 1 else name), name, length
+
+
+def run(config) -> dict:
+    workdir = Path(config.workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    runs = list(_runs(config))
+    if config.descriptors:
+        if len(runs) != 1:
+            raise ValueError("--config.descriptors scores one dataset at a time")
+        with np.load(config.descriptors) as given:
+            precomputed = {"database": given["database"], "queries": given["queries"]}
+    else:
+        if not config.checkpoint:
+            raise ValueError("set --config.checkpoint (a converted directory or a reference checkpoint), or "
+                             "--config.descriptors")
+        from unipr3d_jax import load_unipr3d
+
+        model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora)
+    results = {}
+    for result_name, name, length in runs:
+        start = time.perf_counter()
+        places = load_dataset(name, config.data_root, length)
+        if config.descriptors:
+            database, queries = precomputed["database"], precomputed["queries"]
+        else:
+            size = tuple(config.image_size)
+            database = compute_descriptors(model, variables, places, "database", size, config.batch_size,
+                                           config.workers, workdir / f"{result_name}_database.npy",
+                                           np.dtype(config.store_dtype))
+            queries = compute_descriptors(model, variables, places, "queries", size, config.batch_size,
+                                          config.workers)
+        outcome = evaluate(places, database, queries, tuple(config.ks), max(config.top_k, *config.ks),
+                           config.chunk_size)
+        np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
+                 distances=outcome["distances"])
+        if name == "msls_challenge":
+            write_challenge_submission(workdir / "msls_challenge_submission.txt", places, outcome["predictions"])
+        results[result_name] = dict(outcome["metrics"], seconds=time.perf_counter() - start)
+        save_results(workdir, results)  # after every dataset, so a long run keeps what it has
+    print(format_table(results, tuple(config.ks)))
+    return results
+
+
+def main(argv) -> int:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    run(_CONFIG.value)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(app.run(main))

@@ -1,0 +1,83 @@
+"""eval.py end to end on a generated dataset with the tiny reference model, and on precomputed descriptors; the
+expected recall is computed here by brute force, independently of the evaluation code."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from unipr3d_jax import load_unipr3d
+from unipr3d_jax.convert import main as convert_main
+from unipr3d_jax.data import PlaceSet
+from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.salad_lists import nordland
+from unipr3d_jax.data.synthetic import write_vg
+from unipr3d_jax.data.vg_format import tokyo247
+from unipr3d_jax.evaluation import write_challenge_submission
+
+REPO = Path(__file__).parent.parent
+sys.path.insert(0, str(REPO))
+from configs.eval import get_config  # noqa: E402
+from eval import run  # noqa: E402
+
+
+def _brute_force_recall(database, queries, positives, ks):
+    distances = ((queries[:, None, :].astype(np.float64) - database[None].astype(np.float64)) ** 2).sum(-1)
+    ranking = np.argsort(distances, axis=1, kind="stable")
+    return {k: 100.0 * np.mean([np.isin(ranking[i, :k], p).any() for i, p in enumerate(positives)]) for k in ks}
+
+
+def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
+    places = nordland("unused")
+    rng = np.random.default_rng(0)
+    database = rng.normal(size=(len(places.database), 8)).astype(np.float32)
+    queries = rng.normal(size=(len(places.queries), 8)).astype(np.float32)
+    queries[::2] = database[10 * np.arange(0, len(queries), 2)] + 0.01  # every other query finds its frame
+    np.savez(tmp_path / "descriptors.npz", database=database, queries=queries)
+    config = get_config("nordland")
+    config.descriptors, config.workdir = str(tmp_path / "descriptors.npz"), str(tmp_path / "out")
+    results = run(config)
+    expected = _brute_force_recall(database, queries, places.positives, (1, 5, 10))
+    stored = json.loads((tmp_path / "out" / "results.json").read_text())["nordland"]
+    for k in (1, 5, 10):
+        assert abs(stored[f"R@{k}"] - expected[k]) < 1e-9 and abs(results["nordland"][f"R@{k}"] - expected[k]) < 1e-9
+    assert 50.0 <= stored["R@1"] < 52.0 and stored["num_queries"] == 2760 and stored["num_database"] == 27592
+    predictions = np.load(tmp_path / "out" / "nordland_predictions.npz")["predictions"]
+    assert predictions.shape == (2760, 25) and (predictions[0::2, 0] == 10 * np.arange(0, 2760, 2)).all()
+
+
+def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
+    size = (70, 112)
+    checkpoint = tmp_path / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
+    write_vg(tmp_path / "data" / "tokyo247", database=10, queries=4, spacing=8.0, size_hw=size)
+    command = [sys.executable, "eval.py", "--config", "configs/eval.py:tokyo247", f"--config.checkpoint={checkpoint}",
+               f"--config.data_root={tmp_path / 'data'}", f"--config.workdir={tmp_path / 'out'}",
+               "--config.image_size=(70, 112)", "--config.batch_size=3", "--config.top_k=10"]
+    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert finished.returncode == 0, finished.stderr[-3000:]
+    assert "tokyo247" in finished.stdout and "R@1" in finished.stdout
+    stored = json.loads((tmp_path / "out" / "results.json").read_text())["tokyo247"]
+
+    places = tokyo247(tmp_path / "data" / "tokyo247")
+    model, variables = load_unipr3d(checkpoint)
+
+    def describe(items):
+        images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
+        return np.asarray(model.apply(variables, images))
+
+    expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5, 10))
+    assert stored["num_database"] == 10 and stored["num_queries"] == 4 and stored["descriptor_dim"] == 352
+    for k in (1, 5, 10):
+        assert abs(stored[f"R@{k}"] - expected[k]) < 1e-9
+    database = np.load(tmp_path / "out" / "tokyo247_database.npy", mmap_mode="r")
+    np.testing.assert_allclose(database, describe(places.database), atol=1e-5)
+
+
+def test_challenge_submission_format(tmp_path):
+    places = PlaceSet("msls_test", tmp_path, (("test/a/database/images/dbA.jpg",), ("test/a/database/images/dbB.jpg",)),
+                      (("test/a/query/images/qA.jpg",),), None)
+    write_challenge_submission(tmp_path / "sub.txt", places, np.array([[1, 0]]))
+    assert (tmp_path / "sub.txt").read_text() == "qA dbB dbA\n"

@@ -1,0 +1,106 @@
+"""Exact nearest-neighbour search over descriptor databases of any size, and Recall@k as the field computes it.
+
+Search streams the database in chunks and keeps a running top-K per query, so memory is bounded by the chunk, not
+the database; the database can live in a memory-mapped file (float32 or float16). Distances are squared L2 in
+float32; ties go to the lower database index, as a stable sort would order them.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+
+def recall_at_k(predictions: np.ndarray, positives: Sequence[np.ndarray], ks=(1, 5, 10)) -> dict[int, float]:
+    """Fraction of queries with a true positive among their first k predictions, for each k; a query without
+    positives counts as a miss (readers drop such queries where the protocol does)."""
+    predictions = np.asarray(predictions)
+    if len(predictions) != len(positives):
+        raise ValueError(f"{len(predictions)} prediction rows for {len(positives)} queries")
+    if max(ks) > predictions.shape[1]:
+        raise ValueError(f"k={max(ks)} needs at least {max(ks)} predictions per query, got {predictions.shape[1]}")
+    first_hit = np.full(len(predictions), np.inf)
+    for q, (row, truth) in enumerate(zip(predictions, positives)):
+        hits = np.flatnonzero(np.isin(row, truth))
+        if hits.size:
+            first_hit[q] = hits[0]
+    return {k: float(np.mean(first_hit < k)) for k in ks}
+
+
+@functools.partial(jax.jit, static_argnames="k")
+def _merge_chunk(queries, chunk, offset, best_distances, best_indices, k: int):
+    chunk = chunk.astype(jnp.float32)
+    distances = (jnp.sum(queries ** 2, axis=1, keepdims=True) - 2.0 * queries @ chunk.T
+                 + jnp.sum(chunk ** 2, axis=1)[None, :])
+    indices = offset + jnp.arange(chunk.shape[0], dtype=jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
+    # Earlier candidates first: lax.top_k keeps the lower position among equal values, i.e. the lower index.
+    all_distances = jnp.concatenate([best_distances, distances], axis=1)
+    all_indices = jnp.concatenate([best_indices, jnp.broadcast_to(indices, distances.shape)], axis=1)
+    negated, position = jax.lax.top_k(-all_distances, k)
+    return -negated, jnp.take_along_axis(all_indices, position, axis=1)
+
+
+def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence | None = None):
+    """(distances, indices), each (queries, k), nearest first: exact squared-L2 top-k of every query.
+
+    `database` is any (N, D) array-like (numpy, a memory map, float16 or float32); it is read chunk by chunk.
+    Queries are split over `devices` (default: all local devices), each device holding every chunk.
+    """
+    queries = np.asarray(queries, np.float32)
+    num_database = len(database)
+    if num_database < k:
+        raise ValueError(f"k={k} is larger than the database ({num_database} descriptors)")
+    if queries.shape[1] != database.shape[1]:
+        raise ValueError(f"query dimension {queries.shape[1]} differs from the database's {database.shape[1]}")
+    devices = list(devices) if devices is not None else jax.local_devices()
+    pad = (-len(queries)) % len(devices)
+    mesh = Mesh(np.asarray(devices), ("queries",))
+    by_query = NamedSharding(mesh, PartitionSpec("queries"))
+    q = jax.device_put(np.pad(queries, ((0, pad), (0, 0))), by_query)
+    best_d = jax.device_put(np.full((len(q), k), np.inf, np.float32), by_query)
+    best_i = jax.device_put(np.full((len(q), k), -1, np.int32), by_query)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    for start in range(0, num_database, chunk_size):
+        chunk = jax.device_put(np.asarray(database[start:start + chunk_size]), replicated)
+        best_d, best_i = _merge_chunk(q, chunk, start, best_d, best_i, k)
+    return np.asarray(best_d)[:len(queries)], np.asarray(best_i)[:len(queries)].astype(np.int64)
+
+
+def brute_force_search(queries, database, k: int):
+    """The reference for tests and small sets: float64 distances, stable argsort."""
+    queries, database = np.asarray(queries, np.float64), np.asarray(database, np.float64)
+    distances = ((queries[:, None, :] - database[None]) ** 2).sum(-1)
+    order = np.argsort(distances, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(distances, order, axis=1), order
+
+
+class DescriptorStore:
+    """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size."""
+
+    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))
+        self.filled = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        end = self.filled + len(rows)
+        if end > len(self.array):
+            raise ValueError(f"{self.path}: {end} rows exceed the declared {len(self.array)}")
+        self.array[self.filled:end] = rows
+        self.filled = end
+
+    def close(self) -> np.ndarray:
+        """Flushes and returns a read-only memory map of the finished file."""
+        if self.filled != len(self.array):
+            raise ValueError(f"{self.path}: {self.filled} of {len(self.array)} rows written")
+        self.array.flush()
+        del self.array
+        return np.load(self.path, mmap_mode="r")
