@@ -25,6 +25,7 @@ bench: $(VENV)/.installed
 	$(PY) benchmarks/descriptor.py --frames 5 --batch 1
 	$(PY) benchmarks/sinkhorn.py
 	$(PY) benchmarks/input_pipeline.py
+	$(PY) benchmarks/search.py
 
 clean:
 	rm -rf $(VENV) runs

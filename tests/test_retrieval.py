@@ -48,6 +48,8 @@ def test_float16_memory_mapped_database_keeps_the_neighbours(tmp_path):
     _, from_float32 = search(queries, database, k=5, chunk_size=50)
     np.testing.assert_array_equal(from_float16, from_float32)
     assert (from_float16[:, 0] == np.arange(0, 300, 7)).all()
+    _, from_slice = search(queries[3:], stored[21:], k=2, chunk_size=50)  # a slice of the mapping
+    assert (from_slice[:, 0] == np.arange(21, 300, 7) - 21).all()
 
 
 def test_store_refuses_overflow_and_short_files(tmp_path):

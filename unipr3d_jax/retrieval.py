@@ -8,6 +8,7 @@ float32; ties go to the lower database index, as a stable sort would order them.
 from __future__ import annotations
 
 import functools
+import mmap
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -67,10 +68,28 @@ def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence
     best_d = jax.device_put(np.full((len(q), k), np.inf, np.float32), by_query)
     best_i = jax.device_put(np.full((len(q), k), -1, np.int32), by_query)
     replicated = NamedSharding(mesh, PartitionSpec())
-    for start in range(0, num_database, chunk_size):
-        chunk = jax.device_put(np.asarray(database[start:start + chunk_size]), replicated)
-        best_d, best_i = _merge_chunk(q, chunk, start, best_d, best_i, k)
+    for start, rows in _chunks(database, chunk_size):
+        previous = best_d
+        best_d, best_i = _merge_chunk(q, jax.device_put(rows, replicated), start, best_d, best_i, k)
+        previous.block_until_ready()  # at most two chunks in flight: asynchronous dispatch would queue them all
     return np.asarray(best_d)[:len(queries)], np.asarray(best_i)[:len(queries)].astype(np.int64)
+
+
+def _chunks(database, chunk_size: int):
+    """(start, rows) over the database. A memory-mapped file is read with plain reads instead of through the
+    mapping, so the pages already searched do not accumulate in the process's memory."""
+    # Only a whole mapping: a slice of a memmap keeps its parent's `offset`, which would misplace the reads.
+    if isinstance(database, np.memmap) and isinstance(database.base, mmap.mmap) and database.flags.c_contiguous:
+        row_bytes = database.dtype.itemsize * database.shape[1]
+        with open(database.filename, "rb") as f:
+            for start in range(0, len(database), chunk_size):
+                count = min(chunk_size, len(database) - start)
+                f.seek(database.offset + start * row_bytes)
+                rows = np.fromfile(f, database.dtype, count * database.shape[1]).reshape(count, -1)
+                yield start, rows
+        return
+    for start in range(0, len(database), chunk_size):
+        yield start, np.asarray(database[start:start + chunk_size])
 
 
 def brute_force_search(queries, database, k: int):
