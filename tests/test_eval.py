@@ -56,7 +56,7 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
     command = [sys.executable, "eval.py", "--config", "configs/eval.py:tokyo247", f"--config.checkpoint={checkpoint}",
                f"--config.data_root={tmp_path / 'data'}", f"--config.workdir={tmp_path / 'out'}",
                "--config.image_size=(70, 112)", "--config.batch_size=3", "--config.top_k=10"]
-    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
     assert finished.returncode == 0, finished.stderr[-3000:]
     assert "tokyo247" in finished.stdout and "R@1" in finished.stdout
     stored = json.loads((tmp_path / "out" / "results.json").read_text())["tokyo247"]

@@ -40,6 +40,7 @@ class LoadFrames:
 
 
 BAD_IMAGE_POLICIES = ("raise", "skip")
+_log = logging.getLogger(__name__)
 _skipped = 0
 
 
@@ -57,7 +58,7 @@ def skipping_bad_images(draw: Callable, policy: str) -> Callable:
             return draw(*args)
         except DatasetError as error:
             _skipped += 1
-            logging.warning("skipped a training sample (%d skipped so far in this process): %s", _skipped, error)
+            _log.warning("skipped a training sample (%d skipped so far in this process): %s", _skipped, error)
             return None
 
     return guarded
