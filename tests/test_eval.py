@@ -81,3 +81,30 @@ def test_challenge_submission_format(tmp_path):
                       (("test/a/query/images/qA.jpg",),), None)
     write_challenge_submission(tmp_path / "sub.txt", places, np.array([[1, 0]]))
     assert (tmp_path / "sub.txt").read_text() == "qA dbB dbA\n"
+
+
+def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
+    size = (70, 112)
+    checkpoint = tmp_path / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
+    from unipr3d_jax.data.synthetic import write_msls
+
+    write_msls(tmp_path / "data" / "msls", cities=("cph", "sf"), frames=8, spacing=6.0, sequence_length=8,
+               size_hw=size)
+    config = get_config("msls_val_seq")
+    config.checkpoint, config.data_root, config.workdir = str(checkpoint), str(tmp_path / "data"), str(tmp_path / "o")
+    config.image_size, config.batch_size, config.top_k, config.ks = size, 2, 6, (1, 5)
+    stored = run(config)["msls_val_seq"]
+
+    from unipr3d_jax.data.msls import VAL_CITIES, msls_places
+
+    places = msls_places(tmp_path / "data" / "msls", VAL_CITIES, length=5)
+    model, variables = load_unipr3d(checkpoint)
+
+    def describe(items):  # each item is a 5-frame sequence, anchor first
+        images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
+        return np.asarray(model.apply(variables, images))
+
+    assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
+    expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5))
+    assert abs(stored["R@1"] - expected[1]) < 1e-9 and abs(stored["R@5"] - expected[5]) < 1e-9
