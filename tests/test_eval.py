@@ -108,3 +108,12 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
     assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
     expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5))
     assert abs(stored["R@1"] - expected[1]) < 1e-9 and abs(stored["R@5"] - expected[5]) < 1e-9
+
+
+def test_sequence_length_sweep_expands_only_sequence_sets():
+    from eval import _runs
+
+    config = get_config("nordland,nordland_seq,oxford1")
+    config.sequence_lengths = (3, 5, 10, 15)
+    assert list(_runs(config)) == [("nordland", "nordland", 5)] + [
+        (f"{name}@{n}", name, n) for name in ("nordland_seq", "oxford1") for n in (3, 5, 10, 15)]

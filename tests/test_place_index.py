@@ -1,0 +1,71 @@
+"""Place search over users' own images: build, append, query, refusal of another model's index."""
+
+import numpy as np
+import pytest
+
+from unipr3d_jax.convert import main as convert_main
+from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
+from unipr3d_jax.place_index import main
+
+SIZE = "70x112"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, fixtures_dir):
+    import cv2
+
+    root = tmp_path_factory.mktemp("places")
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(root / "model"),
+                         "--dino-num-heads", "4"]) == 0
+    street = Street.random(200, 1)
+    for folder, xs, condition in (("walk1", range(0, 60, 10), "day"), ("walk2", range(60, 100, 10), "day"),
+                                  ("new", (20.5, 70.5), "dusk")):
+        rows = ["name,x,y"]
+        for i, x in enumerate(xs):
+            name = f"{folder}_{i:03d}.jpg"
+            cv2.imwrite(str(root / folder / name) if (root / folder).is_dir() else _mkdir(root / folder, name),
+                        render(street, x, CONDITIONS[condition], (70, 112))[..., ::-1])
+            rows.append(f"{name},{x},0")
+        (root / f"{folder}.csv").write_text("\n".join(rows) + "\n")
+    return root
+
+
+def _mkdir(folder, name):
+    folder.mkdir(parents=True, exist_ok=True)
+    return str(folder / name)
+
+
+def test_build_append_query(setup, capsys):
+    root = setup
+    index = root / "index"
+    common = ["--index", str(index), "--checkpoint", str(root / "model"), "--size", SIZE]
+    assert main(["build", "--images", str(root / "walk1"), "--positions", str(root / "walk1.csv"), *common]) == 0
+    assert main(["build", "--images", str(root / "walk2"), "--positions", str(root / "walk2.csv"), *common]) == 0
+    assert "10 items (4 added)" in capsys.readouterr().out
+    descriptors = np.load(index / "descriptors.npy")
+    assert descriptors.shape == (10, 352)
+    assert main(["query", "--index", str(index), "--images", str(root / "new"), "--positions", str(root / "new.csv"),
+                 "--top-k", "3", "--visualize", str(root / "grids")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("  1. ") == 2 and " m away" in out
+    assert sorted(p.name for p in (root / "grids").glob("*_matches.jpg")) == ["new_000_matches.jpg",
+                                                                             "new_001_matches.jpg"]
+
+
+def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir):
+    root = setup
+    index = root / "index_seq"
+    assert main(["build", "--images", str(root / "walk1"), "--index", str(index), "--checkpoint", str(root / "model"),
+                 "--size", SIZE, "--sequence-length", "3"]) == 0
+    capsys.readouterr()
+    assert main(["build", "--images", str(root / "walk2"), "--index", str(index), "--checkpoint", str(root / "model"),
+                 "--size", SIZE]) == 1
+    error = capsys.readouterr().err
+    assert "built with other settings" in error and "sequence_length" in error
+    assert np.load(index / "descriptors.npy").shape == (4, 352)  # 6 frames, windows of 3
+    other = root / "model_base_only"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(other), "--dino-num-heads", "4",
+                         "--stored-lora", "ignore"]) == 0
+    capsys.readouterr()
+    assert main(["query", "--index", str(index), "--images", str(root / "new"), "--checkpoint", str(other)]) == 1
+    assert "built by another model" in capsys.readouterr().err

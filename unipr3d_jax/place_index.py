@@ -1,0 +1,232 @@
+"""Place search over your own images or videos.
+
+    python -m unipr3d_jax.place_index build --images street/ --checkpoint converted/unipr3d --index my_index
+    python -m unipr3d_jax.place_index query --index my_index --images new_photos/ --visualize out/
+
+An index holds the descriptors of its items (single images, or sliding windows of `--sequence-length` frames over an
+ordered folder or video, anchor frame first), the item paths, optional positions, and the identity of the model
+that made it; adding images to an index appends, and an index made by another model is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from unipr3d_jax.data.decode import load_image, read_rgb
+from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.data.sequences import anchor_first
+from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES
+from unipr3d_jax.retrieval import search
+
+INDEX_FILE, DESCRIPTORS_FILE = "index.json", "descriptors.npy"
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
+EARTH_RADIUS = 6371000.0
+
+
+def model_identity(model, variables) -> str:
+    """A fingerprint of the model's sizes and of its heads' weights (which every checkpoint trains): descriptors
+    of different models are not comparable."""
+    import jax
+
+    digest = hashlib.sha256(model.config.heads.__repr__().encode() + model.config.backbone.__repr__().encode())
+    for head in ("geo_salad_head", "dino_salad_head"):
+        for leaf in jax.tree.leaves(variables["params"][head]):
+            digest.update(np.asarray(leaf, np.float32).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def list_frames(source: Path, frames_dir: Path, video_stride: int = 10) -> list[Path]:
+    """Images of a folder (sorted by name) or every `video_stride`-th frame of a video, written as JPEGs."""
+    import cv2
+
+    if source.is_dir():
+        frames = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    elif source.suffix.lower() in VIDEO_SUFFIXES:
+        capture = cv2.VideoCapture(str(source))
+        if not capture.isOpened():
+            raise DatasetError(f"{source}: cannot open the video")
+        frames_dir.mkdir(parents=True, exist_ok=True)
+        frames, number = [], 0
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            if number % video_stride == 0:
+                frames.append(frames_dir / f"{source.stem}_{number:07d}.jpg")
+                cv2.imwrite(str(frames[-1]), frame)
+            number += 1
+    else:
+        raise DatasetError(f"{source}: expected a folder of images or a video ({'/'.join(VIDEO_SUFFIXES)})")
+    if not frames:
+        raise DatasetError(f"{source}: no images found")
+    return [f.absolute() for f in frames]
+
+
+def read_positions(path: Path) -> dict[str, tuple[float, float]]:
+    """`name,x,y` in metres or `name,lat,lon` in degrees (projected to local metres) per image file name."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise DatasetError(f"{path}: no rows")
+    columns = set(rows[0])
+    if {"name", "x", "y"} <= columns:
+        return {r["name"]: (float(r["x"]), float(r["y"])) for r in rows}
+    if {"name", "lat", "lon"} <= columns:
+        lat0 = math.radians(float(rows[0]["lat"]))
+        return {r["name"]: (math.radians(float(r["lon"])) * EARTH_RADIUS * math.cos(lat0),
+                            math.radians(float(r["lat"])) * EARTH_RADIUS) for r in rows}
+    raise DatasetError(f"{path}: expected columns name,x,y (metres) or name,lat,lon (degrees), got {sorted(columns)}")
+
+
+def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
+    if sequence_length == 1:
+        return [[str(f)] for f in frames]
+    if len(frames) < sequence_length:
+        raise DatasetError(f"{len(frames)} frames cannot make a sequence of {sequence_length}")
+    return [[str(p) for p in anchor_first(frames[i:i + sequence_length])]
+            for i in range(len(frames) - sequence_length + 1)]
+
+
+def describe(model, variables, items: list[list[str]], size_hw, batch_size: int = 8) -> np.ndarray:
+    import jax
+
+    apply = jax.jit(model.apply)
+    out = []
+    for start in range(0, len(items), batch_size):
+        batch = items[start:start + batch_size]
+        images = np.stack([[load_image(p, size_hw) for p in item] for item in batch])
+        padded = np.concatenate([images, np.zeros((batch_size - len(batch),) + images.shape[1:], np.float32)])
+        out.append(np.asarray(apply(variables, padded))[:len(batch)])
+    return np.concatenate(out)
+
+
+def _item_position(item, positions):
+    return positions.get(Path(item[0]).name) if positions else None
+
+
+def build(args) -> int:
+    from unipr3d_jax import load_unipr3d
+
+    model, variables = load_unipr3d(args.checkpoint)
+    index = Path(args.index)
+    identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
+                "descriptor_dim": model.config.descriptor_dim, "sequence_length": args.sequence_length,
+                "size": list(args.size)}
+    meta_path = index / INDEX_FILE
+    old = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    if old is not None:
+        clash = {k: (old["identity"][k], identity[k]) for k in ("model", "descriptor_dim", "sequence_length", "size")
+                 if old["identity"][k] != identity[k]}
+        if clash:
+            print(f"error: {index} was built with other settings {clash} (stored, requested); use a new index",
+                  file=sys.stderr)
+            return 1
+    frames = list_frames(Path(args.images), index / "frames", args.video_stride)
+    positions = read_positions(Path(args.positions)) if args.positions else {}
+    items = make_items(frames, args.sequence_length)
+    descriptors = describe(model, variables, items, tuple(args.size), args.batch)
+    entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
+    if old is not None:
+        descriptors = np.concatenate([np.load(index / DESCRIPTORS_FILE), descriptors])
+        entries = old["entries"] + entries
+    index.mkdir(parents=True, exist_ok=True)
+    _atomic_write(index / DESCRIPTORS_FILE, lambda f: np.save(f, descriptors.astype(np.float32)))
+    _atomic_write(meta_path, lambda f: f.write(json.dumps({"identity": identity, "entries": entries}).encode()))
+    print(f"{index}: {len(entries)} items ({len(items)} added), descriptors {descriptors.shape}")
+    return 0
+
+
+def _atomic_write(path: Path, write) -> None:
+    staging = path.with_name(path.name + ".partial")
+    with open(staging, "wb") as f:
+        write(f)
+    os.replace(staging, path)
+
+
+def query(args) -> int:
+    from unipr3d_jax import load_unipr3d
+
+    index = Path(args.index)
+    meta = json.loads((index / INDEX_FILE).read_text())
+    identity = meta["identity"]
+    model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"])
+    if model_identity(model, variables) != identity["model"]:
+        print(f"error: {index} was built by another model; query it with the same checkpoint", file=sys.stderr)
+        return 1
+    frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
+    items = make_items(frames, identity["sequence_length"])
+    descriptors = describe(model, variables, items, tuple(identity["size"]), args.batch)
+    database = np.load(index / DESCRIPTORS_FILE, mmap_mode="r")
+    k = min(args.top_k, len(database))
+    distances, neighbours = search(descriptors, database, k)
+    positions = read_positions(Path(args.positions)) if args.positions else {}
+    for q, item in enumerate(items):
+        print(f"{item[0]}:")
+        here = _item_position(item, positions)
+        for rank, (j, d) in enumerate(zip(neighbours[q], distances[q]), start=1):
+            entry = meta["entries"][j]
+            metres = ""
+            if here is not None and entry["position"] is not None:
+                metres = f"  {math.dist(here, entry['position']):.1f} m away"
+            print(f"  {rank}. {entry['item'][0]}  distance {math.sqrt(max(d, 0.0)):.4f}{metres}")
+        if args.visualize:
+            _grid(Path(args.visualize) / f"{Path(item[0]).stem}_matches.jpg", item, neighbours[q], meta, here,
+                  args.radius)
+    return 0
+
+
+def _grid(path: Path, item, neighbours, meta, here, radius: float) -> None:
+    """Query then its matches in a row; borders green / red when positions say whether a match is within radius."""
+    import cv2
+
+    tiles = []
+    for rank, j in enumerate([None, *neighbours]):
+        source = item[0] if j is None else meta["entries"][j]["item"][0]
+        tile = cv2.resize(read_rgb(source), (224, 168), interpolation=cv2.INTER_AREA)
+        colour = (255, 255, 255)
+        position = None if j is None else meta["entries"][j]["position"]
+        if here is not None and position is not None:
+            colour = (0, 200, 0) if math.dist(here, position) <= radius else (220, 0, 0)
+        tiles.append(cv2.copyMakeBorder(tile, 6, 6, 6, 6, cv2.BORDER_CONSTANT, value=colour))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.concatenate(tiles, axis=1)[..., ::-1])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.place_index", description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name in ("build", "query"):
+        sub = commands.add_parser(name)
+        sub.add_argument("--images", required=True, help="folder of images (ordered by name) or a video")
+        sub.add_argument("--index", required=True, help="index directory")
+        sub.add_argument("--positions", help="CSV name,x,y (metres) or name,lat,lon (degrees) per image name")
+        sub.add_argument("--video-stride", type=int, default=10, help="keep every n-th video frame")
+        sub.add_argument("--batch", type=int, default=8)
+        if name == "build":
+            sub.add_argument("--checkpoint", required=True)
+            sub.add_argument("--sequence-length", type=int, default=1)
+            sub.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(392, 518))
+        else:
+            sub.add_argument("--checkpoint", help="default: the one the index was built with")
+            sub.add_argument("--top-k", type=int, default=5)
+            sub.add_argument("--visualize", help="folder for one image grid per query")
+            sub.add_argument("--radius", type=float, default=25.0, help="metres for a green border")
+    args = parser.parse_args(argv)
+    try:
+        return build(args) if args.command == "build" else query(args)
+    except DatasetError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
