@@ -1,7 +1,7 @@
 """Place search over your own images or videos.
 
-    python -m unipr3d_jax.place_index build --images street/ --checkpoint converted/unipr3d --index my_index
-    python -m unipr3d_jax.place_index query --index my_index --images new_photos/ --visualize out/
+    python -m unipr3d_jax.search build --images street/ --checkpoint converted/unipr3d --index my_index
+    python -m unipr3d_jax.search query --index my_index --images new_photos/ --visualize out/
 
 An index holds the descriptors of its items (single images, or sliding windows of `--sequence-length` frames over an
 ordered folder or video, anchor frame first), the item paths, optional positions, and the identity of the model
@@ -202,7 +202,7 @@ def _grid(path: Path, item, neighbours, meta, here, radius: float) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.place_index", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.search", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     for name in ("build", "query"):
         sub = commands.add_parser(name)

@@ -5,7 +5,7 @@ import pytest
 
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
-from unipr3d_jax.place_index import main
+from unipr3d_jax.search import main
 
 SIZE = "70x112"
 
