@@ -8,14 +8,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report
+from common import report, time_compiled
 
 from unipr3d_jax import init_backbone, preset
 from unipr3d_jax.config import PRESETS
@@ -36,17 +35,8 @@ def main() -> None:
     config = preset(args.size, attention_implementation=implementation)
     model, variables = init_backbone(config, jax.random.key(0))
     images = jax.random.uniform(jax.random.key(1), (args.batch, args.frames, height, width, 3), jnp.float32)
-    forward = jax.jit(lambda v, x: model.apply(v, x)["layers"])
-
-    start = time.perf_counter()
-    compiled = forward.lower(variables, images).compile()
-    compile_s = time.perf_counter() - start
-    compiled(variables, images).block_until_ready()  # warm-up
-    times = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        compiled(variables, images).block_until_ready()
-        times.append(time.perf_counter() - start)
+    compiled, compile_s, times = time_compiled(lambda v, x: model.apply(v, x)["layers"], (variables, images),
+                                               args.repeats)
     latency = statistics.median(times)
     flops = (compiled.cost_analysis() or {}).get("flops") if hasattr(compiled, "cost_analysis") else None
     row = {

@@ -24,6 +24,25 @@ def machine() -> dict:
             "device_count": jax.device_count(), "jax": jax.__version__, "python": platform.python_version()}
 
 
+def time_compiled(fn, args: tuple, repeats: int):
+    """(compiled, compile seconds, per-call seconds) of jax.jit(fn) on args: compile timed apart, one warm-up
+    call, then `repeats` timed calls."""
+    import time
+
+    import jax
+
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return compiled, compile_s, times
+
+
 def report(name: str, rows: list[dict], columns: list[str]) -> Path:
     info = machine()
     print(f"# {name} on {info['device']} ({info['platform']}), {info['cpu']}, {info['cpu_cores']} cores, "

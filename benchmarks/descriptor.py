@@ -8,14 +8,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report
+from common import report, time_compiled
 
 from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset
 from unipr3d_jax.config import PRESETS
@@ -35,17 +34,7 @@ def main() -> None:
     config = UniPR3DConfig(preset(args.size, lora_rank=args.lora_rank), HeadConfig())
     model, variables = init_unipr3d(config, jax.random.key(0))
     images = jax.random.uniform(jax.random.key(1), (args.batch, args.frames, height, width, 3), jnp.float32)
-    describe = jax.jit(model.apply)
-
-    start = time.perf_counter()
-    compiled = describe.lower(variables, images).compile()
-    compile_s = time.perf_counter() - start
-    compiled(variables, images).block_until_ready()  # warm-up
-    times = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        compiled(variables, images).block_until_ready()
-        times.append(time.perf_counter() - start)
+    _, compile_s, times = time_compiled(model.apply, (variables, images), args.repeats)
     latency = statistics.median(times)
     row = {
         "backbone": args.size, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,

@@ -8,14 +8,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report
+from common import report, time_compiled
 
 from unipr3d_jax.optimal_transport import dustbin_marginals, log_sinkhorn
 
@@ -27,19 +26,6 @@ def unrolled_sinkhorn(log_a, log_b, scores, num_iters: int):
         u = log_a - jax.nn.logsumexp(scores + v[:, None, :], axis=2)
         v = log_b - jax.nn.logsumexp(scores + u[:, :, None], axis=1)
     return scores + u[:, :, None] + v[:, None, :]
-
-
-def _time(fn, inputs, repeats):
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*inputs).compile()
-    compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(*inputs))
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*inputs))
-        times.append(time.perf_counter() - start)
-    return compile_s, statistics.median(times)
 
 
 def main() -> None:
@@ -61,7 +47,8 @@ def main() -> None:
             forward = lambda s, f=solver: f(log_a, log_b, s)  # noqa: E731
             backward = jax.grad(lambda s, f=solver: jnp.exp(f(log_a, log_b, s)).sum())
             for mode, fn in (("forward", forward), ("forward+backward", backward)):
-                compile_s, latency = _time(fn, (scores,), args.repeats)
+                _, compile_s, times = time_compiled(fn, (scores,), args.repeats)
+                latency = statistics.median(times)
                 rows.append({"solver": name, "iters": iters, "mode": mode, "batch": args.batch, "rows": m,
                              "cols": n, "compile_s": compile_s, "latency_ms": latency * 1e3})
     report(f"sinkhorn_b{args.batch}_m{args.clusters}_n{n}", rows, list(rows[0]))
