@@ -6,11 +6,12 @@ import pytest
 from flax import traverse_util
 from safetensors.numpy import load_file
 
+from unipr3d_jax.config import HeadConfig
 from unipr3d_jax.heads import SaladHead, TokenPooling
 
 BOUND = 2e-5
-SIZES = dict(hidden_dim=56, token_hidden_dim=80, token_mid_dim=24, token_post_hidden_dim=40, token_dim=32, num_clusters=8,
-             cluster_dim=16)
+SIZES = HeadConfig(hidden_dim=56, token_hidden_dim=80, token_mid_dim=24, token_post_hidden_dim=40, token_dim=32,
+                   num_clusters=8, cluster_dim=16)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def test_token_pooling(golden):
 
 
 def test_dino_head_with_gradient(golden):
-    head = SaladHead(use_first_token=True, **SIZES)
+    head = SaladHead(SIZES, use_first_token=True)
     variables = torch_to_flax(golden, "headA.param.")
     tokens = golden["headA.input_tokens"]
     out = head.apply(variables, tokens)
@@ -51,18 +52,18 @@ def test_dino_head_with_gradient(golden):
 
 
 def test_geo_head(golden):
-    head = SaladHead(use_first_token=False, **SIZES)
+    head = SaladHead(SIZES, use_first_token=False)
     out = head.apply(torch_to_flax(golden, "headB.param."), golden["headB.input_tokens"])
     np.testing.assert_allclose(out, golden["headB.output"], atol=BOUND, rtol=0)
 
 
 def test_dino_head_ignores_frame_order_and_geo_head_ignores_first_token(golden):
     tokens = golden["headA.input_tokens"]
-    head = SaladHead(use_first_token=True, **SIZES)
+    head = SaladHead(SIZES, use_first_token=True)
     variables = torch_to_flax(golden, "headA.param.")
     permuted = tokens[:, [2, 0, 1]]
     np.testing.assert_allclose(head.apply(variables, permuted), head.apply(variables, tokens), atol=1e-5)
-    geo = SaladHead(use_first_token=False, **SIZES)
+    geo = SaladHead(SIZES, use_first_token=False)
     geo_vars = torch_to_flax(golden, "headB.param.")
     geo_tokens = golden["headB.input_tokens"].copy()
     before = geo.apply(geo_vars, geo_tokens)

@@ -127,7 +127,6 @@ def test_each_head_on_the_reference_tokens(io, loaded, case, head):
     else:
         parts = [io[f"{case}.dino_cls_token"][:, None], io[f"{case}.dino_reg_tokens"], io[f"{case}.dino_patch_tokens"]]
         tokens = np.concatenate(parts, axis=1).reshape(batch, frames, -1, parts[0].shape[-1])
-    sizes = {k: v for k, v in vars(model.config.heads).items()}
-    module = SaladHead(patch_start_idx=5, use_first_token=head == "dino", **sizes)
+    module = SaladHead(model.config.heads, patch_start_idx=5, use_first_token=head == "dino")
     ours = module.apply({"params": variables["params"][f"{head}_salad_head"]}, tokens)
     np.testing.assert_allclose(ours, io[f"{case}.{head}_descriptor"], atol=BOUND, rtol=0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from unipr3d_jax.config import HeadConfig
 from unipr3d_jax.optimal_transport import gem, l2_normalize, transport_aggregate
 
 
@@ -61,31 +62,24 @@ class SaladHead(nn.Module):
     `frame_mask` (B, S), True for real frames, leaves padded frames out of both.
     """
 
+    config: HeadConfig = HeadConfig()
     patch_start_idx: int = 5
     use_first_token: bool = False
-    num_clusters: int = 64
-    cluster_dim: int = 128
-    hidden_dim: int = 512
-    token_hidden_dim: int = 1024
-    token_mid_dim: int = 512
-    token_post_hidden_dim: int = 512
-    token_dim: int = 256
-    dropout: float = 0.3
-    sinkhorn_iters: int = 3
 
     @nn.compact
     def __call__(self, tokens, frame_mask=None, deterministic: bool = True):
         batch, _, tokens_per_frame, width = tokens.shape
         patches_per_frame = tokens_per_frame - self.patch_start_idx
-        if frame_mask is not None and patches_per_frame <= self.num_clusters:
+        c = self.config
+        if frame_mask is not None and patches_per_frame <= c.num_clusters:
             raise ValueError(f"with a frame_mask a sequence may be a single frame, whose {patches_per_frame} patch "
-                             f"tokens must outnumber the {self.num_clusters} clusters; use larger images")
+                             f"tokens must outnumber the {c.num_clusters} clusters; use larger images")
         tokens = tokens.astype(jnp.float32)
         patches = tokens[:, :, self.patch_start_idx:].reshape(batch, -1, width)  # token index s * P + p
         registers = tokens[:, :, 1:self.patch_start_idx].reshape(batch, -1, width)
         parts = [self._patch_transport(patches, _per_token(frame_mask, patches_per_frame), deterministic)]
-        pooling = dict(hidden_dim=self.token_hidden_dim, mid_dim=self.token_mid_dim,
-                       post_hidden_dim=self.token_post_hidden_dim, out_dim=self.token_dim, dropout=self.dropout)
+        pooling = dict(hidden_dim=c.token_hidden_dim, mid_dim=c.token_mid_dim, post_hidden_dim=c.token_post_hidden_dim,
+                       out_dim=c.token_dim, dropout=c.dropout)
         if self.use_first_token:
             parts.append(TokenPooling(**pooling, name="camera_token_pooling")(tokens[:, :, 0], frame_mask,
                                                                               deterministic))
@@ -94,12 +88,13 @@ class SaladHead(nn.Module):
         return jnp.concatenate(parts, axis=-1)
 
     def _patch_transport(self, patches, token_mask, deterministic):
-        features = TwoLayerMLP(self.hidden_dim, self.cluster_dim, self.dropout, name="patch_cluster_features")(
+        c = self.config
+        features = TwoLayerMLP(c.hidden_dim, c.cluster_dim, c.dropout, name="patch_cluster_features")(
             patches, deterministic)  # (B, n, l)
-        scores = TwoLayerMLP(self.hidden_dim, self.num_clusters, self.dropout, name="patch_score")(
+        scores = TwoLayerMLP(c.hidden_dim, c.num_clusters, c.dropout, name="patch_score")(
             patches, deterministic)  # (B, n, m)
         dust_bin = self.param("dust_bin", nn.initializers.constant(1.0), ())
-        return transport_aggregate(features, scores, dust_bin, self.sinkhorn_iters, token_mask)
+        return transport_aggregate(features, scores, dust_bin, c.sinkhorn_iters, token_mask)
 
 
 def _per_token(frame_mask, tokens_per_frame: int):

@@ -7,7 +7,6 @@ and the 2D ("dino") head pools the DINOv2 outputs (class token, registers, patch
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -63,7 +62,7 @@ class UniPR3D(nn.Module):
         out = VGGTBackbone(c.backbone, name="aggregator")(images, frame_mask, deterministic=deterministic)
         dino_tokens = jnp.concatenate([out["dino_cls"][:, :, None], out["dino_registers"], out["dino_patches"]],
                                       axis=2)
-        head = functools.partial(SaladHead, patch_start_idx=out["patch_start_idx"], **dataclasses.asdict(c.heads))
+        head = functools.partial(SaladHead, c.heads, out["patch_start_idx"])
         geo = head(use_first_token=False, name="geo_salad_head")(out["layers"][-1], frame_mask, deterministic)
         dino = head(use_first_token=True, name="dino_salad_head")(dino_tokens, frame_mask, deterministic)
         descriptor = jnp.concatenate([geo, dino], axis=-1)
