@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from unipr3d_jax.attention import patch_positions
@@ -17,6 +18,8 @@ from unipr3d_jax.lora import lora_is_active
 AGGREGATOR_NORM_EPS = 1e-5  # PyTorch's LayerNorm default, used by every aggregator block
 AGGREGATOR_LAYER_SCALE_INIT = 0.01
 _TOKEN_INIT = nn.initializers.normal(0.02)
+_REMAT_POLICIES = {"full": jax.checkpoint_policies.nothing_saveable,
+                   "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
 
 
 def resolve_layers(return_layers, depth: int) -> tuple[int, ...]:
@@ -103,9 +106,11 @@ class VGGTBackbone(nn.Module):
 
     def _block(self, name: str, lora) -> Block:
         c = self.config
-        return Block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
+        block = Block if c.remat == "none" else nn.remat(Block, policy=_REMAT_POLICIES[c.remat],
+                                                         static_argnums=(4,))  # (self, x, positions, mask, det.)
+        return block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
                      layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
-                     lora=lora, name=name)
+                     lora=lora, dtype=c.compute_dtype, name=name)
 
     def _global_key_mask(self, frame_mask, batch, frames, height, width):
         if frame_mask is None:

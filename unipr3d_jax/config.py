@@ -9,6 +9,9 @@ from typing import Any
 from unipr3d_jax.lora import LoRASettings
 
 ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn")
+COMPUTE_DTYPES = ("float32", "bfloat16")
+# Rematerialisation of each aggregator block in the backward pass: what the forward keeps (jax.checkpoint policies).
+REMAT_POLICIES = ("none", "full", "dots")
 
 
 def _replace(self, **changes: Any):
@@ -53,6 +56,9 @@ class BackboneConfig:
     lora_rank: int = 0
     lora_alpha: float = 16.0
     lora_dropout: float = 0.1
+    # Matmul and attention inputs; the residual stream, norms, softmax and heads stay float32 (autocast-style).
+    compute_dtype: str = "float32"
+    remat: str = "none"  # "full" recomputes each aggregator block; "dots" keeps its matmul outputs
 
     def __post_init__(self):
         for name in ("embed_dim", "depth", "num_heads", "dino_depth", "dino_num_heads", "patch_size",
@@ -75,6 +81,10 @@ class BackboneConfig:
         if self.attention_implementation not in ATTENTION_IMPLEMENTATIONS:
             raise ValueError(f"BackboneConfig.attention_implementation must be one of {ATTENTION_IMPLEMENTATIONS}, "
                              f"got {self.attention_implementation!r}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"BackboneConfig.compute_dtype must be one of {COMPUTE_DTYPES}, got {self.compute_dtype!r}")
+        if self.remat not in REMAT_POLICIES:
+            raise ValueError(f"BackboneConfig.remat must be one of {REMAT_POLICIES}, got {self.remat!r}")
 
     @property
     def head_dim(self) -> int:

@@ -34,11 +34,12 @@ def interpolate_pos_embed(pos_embed, grid_hw: tuple[int, int], image_hw: tuple[i
 class PatchEmbed(nn.Module):
     embed_dim: int
     patch_size: int
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, images):
         p = self.patch_size
-        x = nn.Conv(self.embed_dim, (p, p), strides=(p, p), padding="VALID", name="proj")(images)
+        x = nn.Conv(self.embed_dim, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype, name="proj")(images)
         return x.reshape(x.shape[0], -1, self.embed_dim)  # row-major over the patch grid
 
 
@@ -56,7 +57,7 @@ class DinoV2(nn.Module):
         pos_embed = self.param("pos_embed", _TOKEN_INIT, (1, 1 + c.pos_embed_grid ** 2, c.embed_dim))
         register_tokens = self.param("register_tokens", _TOKEN_INIT, (1, c.num_register_tokens, c.embed_dim))
 
-        x = PatchEmbed(c.embed_dim, c.patch_size, name="patch_embed")(images)
+        x = PatchEmbed(c.embed_dim, c.patch_size, c.compute_dtype, name="patch_embed")(images)
         x = jnp.concatenate([jnp.broadcast_to(cls_token, (n, 1, c.embed_dim)), x], axis=1)
         x = x + interpolate_pos_embed(pos_embed, grid, (height, width))
         # Registers are inserted after the position embedding, so they get none.
@@ -64,7 +65,7 @@ class DinoV2(nn.Module):
         x = jnp.concatenate([x[:, :1], registers, x[:, 1:]], axis=1)
         for i in range(c.dino_depth):
             x = Block(c.dino_num_heads, c.mlp_dim, DINO_NORM_EPS, implementation=c.attention_implementation,
-                      name=f"blocks_{i}")(x)
+                      dtype=c.compute_dtype, name=f"blocks_{i}")(x)
         x = LayerNorm(epsilon=DINO_NORM_EPS, name="norm")(x)
         r = c.num_register_tokens
         return {"cls": x[:, 0], "registers": x[:, 1:1 + r], "patches": x[:, 1 + r:]}

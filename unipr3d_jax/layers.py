@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 
 import flax.linen as nn
+import jax.numpy as jnp
 
 from unipr3d_jax.attention import dot_product_attention, rope_2d
 from unipr3d_jax.lora import LoRADense, LoRASettings
@@ -25,13 +26,14 @@ class LayerScale(nn.Module):
 class Mlp(nn.Module):
     hidden_dim: int
     lora: LoRASettings | None = None
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
         width = x.shape[-1]
-        x = LoRADense(self.hidden_dim, self.lora, name="fc1")(x, deterministic)
+        x = LoRADense(self.hidden_dim, self.lora, self.dtype, name="fc1")(x, deterministic)
         x = nn.gelu(x, approximate=False)  # the reference uses the exact erf GELU
-        return LoRADense(width, self.lora, name="fc2")(x, deterministic)
+        return LoRADense(width, self.lora, self.dtype, name="fc2")(x, deterministic)
 
 
 class Attention(nn.Module):
@@ -43,12 +45,13 @@ class Attention(nn.Module):
     rope_frequency: float = 100.0
     implementation: str | None = None
     lora: LoRASettings | None = None
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, positions=None, mask=None, deterministic: bool = True):
         batch, tokens, width = x.shape
         head_dim = width // self.num_heads
-        qkv = LoRADense(3 * width, self.lora, name="qkv")(x, deterministic)
+        qkv = LoRADense(3 * width, self.lora, self.dtype, name="qkv")(x, deterministic)
         qkv = qkv.reshape(batch, tokens, 3, self.num_heads, head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.qk_norm:
@@ -57,8 +60,9 @@ class Attention(nn.Module):
         if positions is not None:
             q = rope_2d(q, positions, self.rope_frequency)
             k = rope_2d(k, positions, self.rope_frequency)
+        q, k, v = (t.astype(self.dtype) for t in (q, k, v))
         out = dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
-        return LoRADense(width, self.lora, name="proj")(out.reshape(batch, tokens, width), deterministic)
+        return LoRADense(width, self.lora, self.dtype, name="proj")(out.reshape(batch, tokens, width), deterministic)
 
 
 class Block(nn.Module):
@@ -72,13 +76,14 @@ class Block(nn.Module):
     layer_scale_init: float = 1.0
     implementation: str | None = None
     lora: LoRASettings | None = None
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, positions=None, mask=None, deterministic: bool = True):
         attn = Attention(self.num_heads, qk_norm=self.qk_norm, rope_frequency=self.rope_frequency,
-                         implementation=self.implementation, lora=self.lora, name="attn")
+                         implementation=self.implementation, lora=self.lora, dtype=self.dtype, name="attn")
         h = attn(LayerNorm(epsilon=self.norm_eps, name="norm1")(x), positions, mask, deterministic)
         x = x + LayerScale(self.layer_scale_init, name="ls1")(h)
-        h = Mlp(self.mlp_dim, self.lora, name="mlp")(LayerNorm(epsilon=self.norm_eps, name="norm2")(x),
+        h = Mlp(self.mlp_dim, self.lora, self.dtype, name="mlp")(LayerNorm(epsilon=self.norm_eps, name="norm2")(x),
                                                       deterministic)
         return x + LayerScale(self.layer_scale_init, name="ls2")(h)

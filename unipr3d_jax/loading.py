@@ -26,7 +26,7 @@ from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
 
 # Fields that only change how the model computes, not which weights it has.
-_RUNTIME_FIELDS = {"attention_implementation"}
+_RUNTIME_FIELDS = {"attention_implementation", "compute_dtype", "remat"}
 
 
 def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, dict]:

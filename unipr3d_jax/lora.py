@@ -44,12 +44,14 @@ class LoRADense(nn.Module):
 
     features: int
     lora: LoRASettings | None = None
+    dtype: jnp.dtype = jnp.float32  # of the matmul inputs and the output; parameters stay float32
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        y = jnp.dot(x, kernel.astype(x.dtype)) + bias.astype(x.dtype)
+        x = x.astype(self.dtype)
+        y = jnp.dot(x, kernel.astype(self.dtype)) + bias.astype(self.dtype)
         if self.lora is None:
             return y
         rank = self.lora.rank
@@ -57,7 +59,7 @@ class LoRADense(nn.Module):
                                                                                (x.shape[-1], rank))).value
         lora_b = self.variable(LORA_COLLECTION, "lora_B", lambda: jnp.zeros((rank, self.features))).value
         h = nn.Dropout(self.lora.dropout)(x, deterministic=deterministic)
-        return y + jnp.dot(jnp.dot(h, lora_a.astype(x.dtype)), lora_b.astype(x.dtype)) * self.lora.scaling
+        return y + jnp.dot(jnp.dot(h, lora_a.astype(self.dtype)), lora_b.astype(self.dtype)) * self.lora.scaling
 
 
 def lora_is_active(module: nn.Module, rank: int) -> bool:

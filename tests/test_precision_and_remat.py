@@ -1,0 +1,51 @@
+"""bfloat16 compute and rematerialised blocks are choices of how to compute, not of what: they must agree with
+the float32, fully stored path."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
+from unipr3d_jax.model import UniPR3D, init_unipr3d
+
+HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_dim=32, token_mid_dim=16,
+                   token_post_hidden_dim=16, token_dim=16)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    config = UniPR3DConfig(preset("tiny", lora_rank=4), HEADS)
+    _, variables = init_unipr3d(config, jax.random.key(0))
+    # Non-zero adapters, so the LoRA path is exercised too.
+    variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(1), a.shape) * 0.1,
+                                     variables["lora"])
+    images = jax.random.uniform(jax.random.key(2), (2, 3, 42, 56, 3))
+    return config, variables, images
+
+
+def _variant(config, **changes):
+    return UniPR3D(UniPR3DConfig(config.backbone.replace(**changes), config.heads))
+
+
+def test_bfloat16_compute_stays_close_to_float32(setup):
+    config, variables, images = setup
+    reference = _variant(config).apply(variables, images)
+    low = _variant(config, compute_dtype="bfloat16").apply(variables, images)
+    assert low.dtype == jnp.float32
+    cosine = jnp.sum(reference * low, -1) / (jnp.linalg.norm(reference, axis=-1) * jnp.linalg.norm(low, axis=-1))
+    assert float(cosine.min()) >= 0.999
+    assert float(jnp.abs(reference - low).max()) > 1e-6  # it really computed in bfloat16
+
+
+@pytest.mark.parametrize("policy", ["full", "dots"])
+def test_remat_gives_the_same_gradients(setup, policy):
+    config, variables, images = setup
+
+    def loss(lora, model):
+        return jnp.sum(model.apply({**variables, "lora": lora}, images) ** 2)
+
+    stored = jax.jit(jax.grad(loss), static_argnums=1)(variables["lora"], _variant(config))
+    recomputed = jax.jit(jax.grad(loss), static_argnums=1)(variables["lora"], _variant(config, remat=policy))
+    for a, b in zip(jax.tree.leaves(stored), jax.tree.leaves(recomputed)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
