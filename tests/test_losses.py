@@ -96,3 +96,9 @@ def test_batch_accuracy_is_the_reference_statistic(unipr3d, salad):
     _, details = mined_multi_similarity_loss(jnp.asarray(salad["ms.embeddings"]), jnp.asarray(salad["ms.labels"]))
     assert float(details["batch_acc"]) == pytest.approx(0.375)
     assert int(details["mined_positive_pairs"]) == 22 and int(details["mined_negative_pairs"]) == 51
+
+
+def test_non_finite_descriptors_give_a_non_finite_loss():
+    x = np.array(jax.random.normal(jax.random.key(0), (2, 5, 8)))
+    x[1, 0, 3] = np.nan
+    assert np.isnan(float(semi_hard_triplet_loss(jnp.asarray(x))[0]))

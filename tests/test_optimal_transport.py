@@ -131,3 +131,12 @@ def test_unipr3d_do_opt(heads_golden):
     # The reference takes features (B, l, n) and scores (B, m, n); ours are token-major.
     ours = transport_aggregate(g["features"].transpose(0, 2, 1), g["scores"].transpose(0, 2, 1), g["dust_bin"])
     np.testing.assert_allclose(ours, g["output"], atol=BOUND, rtol=0)
+
+
+def test_l2_normalize_has_a_finite_gradient_at_zero():
+    from unipr3d_jax.optimal_transport import l2_normalize
+
+    x = jnp.zeros((2, 4)).at[1].set(jnp.array([3.0, 4.0, 0.0, 0.0]))
+    grad = jax.grad(lambda v: jnp.sum(l2_normalize(v) * jnp.arange(4.0)))(x)
+    assert np.isfinite(np.asarray(grad)).all()
+    np.testing.assert_allclose(l2_normalize(x)[1], [0.6, 0.8, 0.0, 0.0], rtol=1e-6)

@@ -9,13 +9,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from unipr3d_jax.optimal_transport import l2_normalize
+
 
 def _euclidean(a, b):
     """Pairwise L2 distances (..., n, D) x (..., m, D) -> (..., n, m), from differences (exact for small sets).
     The gradient at a zero distance is 0, as torch.cdist's, rather than NaN."""
     squared = jnp.sum(jnp.square(a[..., :, None, :] - b[..., None, :, :]), axis=-1)
-    positive = squared > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
+    zero = squared == 0  # not `> 0`, which would turn NaN into a zero distance
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, squared)))
 
 
 def semi_hard_triplet_loss(descriptors, num_positives: int = 2, margin: float = 0.1):
@@ -41,8 +43,7 @@ def semi_hard_triplet_loss(descriptors, num_positives: int = 2, margin: float = 
 
 
 def cosine_similarity_matrix(embeddings):
-    x = embeddings.astype(jnp.float32)
-    x = x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12)  # F.normalize's eps
+    x = l2_normalize(embeddings.astype(jnp.float32))
     return x @ x.T
 
 

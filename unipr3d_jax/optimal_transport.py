@@ -84,5 +84,9 @@ def gem(x, p, eps: float = 1e-6, axis=-2, mask=None):
 
 
 def l2_normalize(x, axis=-1, eps: float = 1e-12):
-    """x / max(||x||, eps), as torch.nn.functional.normalize."""
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=axis, keepdims=True), eps)
+    """x / max(||x||, eps), as torch.nn.functional.normalize, with its finite gradient at x = 0 (the gradient of
+    jnp.linalg.norm there is NaN; dropout and ReLU do produce all-zero vectors in training)."""
+    squared = jnp.sum(jnp.square(x), axis=axis, keepdims=True)
+    nonzero = squared > 0
+    norm = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
+    return x / jnp.maximum(norm, eps)

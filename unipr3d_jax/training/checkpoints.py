@@ -1,0 +1,68 @@
+"""Training checkpoints: the train state and the data position in one Orbax checkpoint per step.
+
+Orbax writes each checkpoint into a temporary directory and renames it when complete, so a run killed during a
+save still has its previous checkpoint; `latest_step` only sees complete ones. SIGTERM (preemption) asks the loop
+to save at the next step boundary and stop.
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import jax
+import orbax.checkpoint as ocp
+
+from unipr3d_jax.training.step import TrainState
+
+
+class TrainCheckpoints:
+    """Saves every `every_steps` steps (and when forced), keeps the last `keep`, restores the latest."""
+
+    def __init__(self, directory: Path, every_steps: int, keep: int):
+        if every_steps < 1 or keep < 1:
+            raise ValueError(f"checkpoint.every_steps and checkpoint.keep must be >= 1, got {every_steps}, {keep}")
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=every_steps, create=True)
+        self._manager = ocp.CheckpointManager(Path(directory).absolute(), options=options)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: TrainState, data_state: dict, force: bool = False) -> bool:
+        """Starts a save (asynchronously) if this step is due or `force`; returns whether it did."""
+        return self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                                data=ocp.args.JsonSave(data_state)), force=force)
+
+    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict]:
+        """The state at `step` with the structure, dtypes and shardings of `like`, and the data position."""
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                                       data=ocp.args.JsonRestore()))
+        return restored.state, restored.data
+
+    def wait(self) -> None:
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+class StopRequest:
+    """Set by SIGTERM (or SIGINT); the loop checks it between steps, saves and stops."""
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def _handle(self, signum, frame):
+        self.signal = signum
+
+    def __bool__(self) -> bool:
+        if jax.process_count() > 1:  # every process must stop at the same step
+            from jax.experimental import multihost_utils
+            return bool(multihost_utils.process_allgather(self.signal is not None).any())
+        return self.signal is not None
+
+    def restore_handlers(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)

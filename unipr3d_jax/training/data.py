@@ -1,0 +1,90 @@
+"""Training batches per epoch, as this process's share of each global micro-batch.
+
+MSLS gives {"images": (b, 1 + nPos + nNeg, L, H, W, 3)} tuples; GSV-Cities gives {"images": (b, K, 1, H, W, 3),
+"labels": (b, K)} place groups. Every epoch is a deterministic grain dataset of (seed, epoch), so the iterator's
+position alone (saved in the checkpoint) lets a resumed run continue with exactly the batches it would have seen.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import grain
+import jax
+import numpy as np
+
+from unipr3d_jax.data import gsv_cities, msls
+from unipr3d_jax.data.pipelines import gsv_batches, msls_tuples, to_iterator
+
+KINDS = ("msls", "gsv_cities")
+
+
+class TrainingData:
+    """The configured training set (read once) and its epochs."""
+
+    def __init__(self, config, global_batch: int, seed: int):
+        self.config, self.seed = config, seed
+        processes = jax.process_count()
+        if global_batch % processes:
+            raise ValueError(f"batch_size={global_batch} must be divisible by the {processes} processes")
+        self.local_batch = global_batch // processes
+        size = tuple(config.image_size)
+        if config.kind == "msls":
+            cities = tuple(config.cities) or msls.TRAIN_CITIES
+            self.train_set = msls.msls_training_set(config.root, cities, config.sequence_length,
+                                                    config.positive_radius, config.negative_radius)
+            available = len(self.train_set.places.queries)
+            per_epoch = min(config.queries_per_epoch or available, available)
+        elif config.kind == "gsv_cities":
+            cities = tuple(config.cities) or gsv_cities.TRAIN_CITIES
+            self.places = gsv_cities.gsv_places(config.root, cities, config.images_per_place)
+            per_epoch = len(self.places)
+        else:
+            raise ValueError(f"data.kind must be one of {KINDS}, got {config.kind!r}")
+        self.size_hw = size
+        self.steps_per_epoch = per_epoch // global_batch
+        if self.steps_per_epoch < 1:
+            raise ValueError(f"data: {per_epoch} training {'queries' if config.kind == 'msls' else 'places'} per "
+                             f"epoch do not fill one batch of batch_size={global_batch}")
+
+    def images_per_step(self, global_batch: int) -> int:
+        c = self.config
+        if c.kind == "msls":
+            return global_batch * (1 + c.num_positives + c.num_negatives) * c.sequence_length
+        return global_batch * c.images_per_place
+
+    def epoch(self, epoch: int, mined_negatives: np.ndarray | None = None):
+        """This process's micro-batches of one epoch, as a checkpointable iterator."""
+        c = self.config
+        if c.kind == "msls":
+            tuples = msls_tuples(self.train_set, self.size_hw, c.num_positives, c.num_negatives,
+                                 c.queries_per_epoch or None, epoch, self.seed, mined_negatives, c.augment,
+                                 c.on_bad_image)
+            batches = self._batched(tuples.map(lambda t: {"images": t["images"]}))
+        else:
+            # gsv_batches batches itself; each process takes every process_count-th batch of local size.
+            batches = gsv_batches(self.places, c.root, self.size_hw, self.local_batch, c.images_per_place,
+                                  self.seed + epoch, c.augment, c.on_bad_image)
+            batches = self._shard(batches)
+        return to_iterator(batches, workers=c.workers)
+
+    def _batched(self, items):
+        batches = items.batch(self.local_batch, drop_remainder=True)
+        return self._shard(batches)
+
+    @staticmethod
+    def _shard(batches):
+        if jax.process_count() == 1:
+            return batches
+        if not isinstance(batches, grain.MapDataset):
+            raise ValueError("data.on_bad_image='skip' is not supported with several processes (their batch "
+                             "counts would diverge); use 'raise'")
+        return batches[jax.process_index()::jax.process_count()]
+
+
+def check_data_paths(config) -> None:
+    """Fails before any work when the data root is missing."""
+    if not config.root:
+        raise ValueError(f"set --config.data.root to the {config.kind} dataset folder")
+    if not Path(config.root).is_dir():
+        raise FileNotFoundError(f"data.root={config.root}: no such directory")

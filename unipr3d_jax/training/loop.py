@@ -1,0 +1,267 @@
+"""The training run: stages of micro-steps with checkpoints, resume, guard rails, logging and validation.
+
+A run's workdir holds everything it needs to continue: `checkpoints/` (train state + data position),
+`model_config.json` (the model being trained), `config.json` (the resolved settings), `metrics.jsonl` and
+`tensorboard/`. Starting the same command again resumes from the latest complete checkpoint; at the end the model
+is exported to `model/`, loadable with `load_unipr3d` and `eval.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from unipr3d_jax.config import UniPR3DConfig
+from unipr3d_jax.convert import config_from_json, config_json, write_converted
+from unipr3d_jax.evaluation import compute_descriptors, evaluate, load_dataset
+from unipr3d_jax.model import UniPR3D, init_unipr3d
+from unipr3d_jax.training import mining
+from unipr3d_jax.training.checkpoints import StopRequest, TrainCheckpoints
+from unipr3d_jax.training.data import TrainingData
+from unipr3d_jax.training.metrics_log import MetricsLog
+from unipr3d_jax.training.model_init import initial_model
+from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, split_variables, trainable_paths
+from unipr3d_jax.training.settings import check_config
+from unipr3d_jax.training.step import (
+    TrainState,
+    compile_train_step,
+    global_batch,
+    loss_function,
+    make_mesh,
+    new_state,
+    state_sharding,
+)
+
+_log = logging.getLogger(__name__)
+MODEL_CONFIG_FILE = "model_config.json"
+INTERRUPTED, FINISHED = "interrupted", "finished"
+
+
+class TrainingDiverged(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    index: int
+    name: str
+    start: int  # first micro-step
+    end: int  # one past the last
+    trainable: tuple[str, ...]
+
+
+def plan_stages(config, steps_per_epoch: int) -> list[Stage]:
+    stages, start = [], 0
+    for i, s in enumerate(config.stages):
+        end = start + round(s["epochs"] * steps_per_epoch)
+        stages.append(Stage(i, s["name"], start, end, tuple(s["trainable"])))
+        start = end
+    return stages
+
+
+def stage_producing(stages: list[Stage], step: int) -> Stage:
+    """The stage whose optimiser state a checkpoint at `step` holds (the one that ran step - 1)."""
+    return next((s for s in stages if s.start <= max(step - 1, 0) < s.end), stages[-1])
+
+
+class Run:
+    """One training run in a workdir (fresh or resumed)."""
+
+    def __init__(self, config):
+        check_config(config)
+        if config.distributed:
+            jax.distributed.initialize()
+        self.config = config
+        self.workdir = Path(config.workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.mesh = make_mesh(config.mesh.model, jax.devices()[:config.mesh.devices or None])
+        self.data = TrainingData(config.data, config.batch_size, config.seed)
+        self.stages = plan_stages(config, self.data.steps_per_epoch)
+        self.total_steps = self.stages[-1].end if not config.max_steps else min(config.max_steps,
+                                                                                self.stages[-1].end)
+        self.checkpoints = TrainCheckpoints(self.workdir / "checkpoints", config.checkpoint.every_steps,
+                                            config.checkpoint.keep)
+        self.log = MetricsLog(self.workdir)
+        self.validation = load_dataset(config.validation.dataset, config.validation.data_root,
+                                       config.validation.sequence_length) if config.validation.dataset else None
+        if jax.process_index() == 0:
+            (self.workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+
+    # --- state -------------------------------------------------------------------------------------------------
+    def _optimizer(self, stage: Stage):
+        o = self.config.optimizer
+        updates = -(-(stage.end - stage.start) // self.config.grad_accumulation)
+        o = o.copy_and_resolve_references()
+        o.total_steps = o.total_steps or updates
+        steps_per_epoch = self.data.steps_per_epoch / self.config.grad_accumulation
+        schedule = learning_rate_schedule(o, max(1, round(steps_per_epoch)))
+        return make_optimizer(o, schedule, self.config.grad_accumulation), schedule
+
+    def _start(self):
+        """(model config, state, data position) from the latest checkpoint, or fresh."""
+        latest = self.checkpoints.latest_step()
+        model_config_path = self.workdir / MODEL_CONFIG_FILE
+        if latest is None:
+            mc, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
+            if jax.process_index() == 0:
+                model_config_path.write_text(config_json(mc) + "\n")
+            stage = self.stages[0]
+            optimizer, _ = self._optimizer(stage)
+            paths = trainable_paths(variables, stage.trainable)
+            state = new_state(variables, optimizer, paths, self.config.seed)
+            state = jax.device_put(state, state_sharding(self.mesh, state))
+            return mc, state, {"epoch": 0, "iterator": None, "mined": None}
+        mc = config_from_json(model_config_path.read_text(), str(model_config_path))
+        stage = stage_producing(self.stages, latest)
+        optimizer, _ = self._optimizer(stage)
+        abstract_vars = jax.eval_shape(lambda: init_unipr3d(mc, jax.random.PRNGKey(0))[1])
+        paths = trainable_paths(abstract_vars, stage.trainable)
+        like = jax.eval_shape(lambda: new_state(abstract_vars, optimizer, paths, 0))
+        like = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), like,
+                            state_sharding(self.mesh, like))
+        state, position = self.checkpoints.restore(latest, like)
+        _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", latest)
+        return mc, state, position
+
+    def _enter_stage(self, state: TrainState, stage: Stage, model):
+        optimizer, schedule = self._optimizer(stage)
+        paths = trainable_paths(state.variables, stage.trainable)
+        if int(state.step) == stage.start and stage.index > 0:  # a new stage: fresh optimiser for its variables
+            trainable, _ = split_variables(state.variables, paths)
+            state = state.replace(opt_state=jax.jit(optimizer.init)(trainable))
+            state = jax.device_put(state, state_sharding(self.mesh, state))
+        step_fn = compile_train_step(self.mesh, state, model=model, loss_fn=loss_function(self.config.loss, self.config.data.num_positives), optimizer=optimizer,
+                                     paths=paths)
+        return state, step_fn, schedule
+
+    # --- loop --------------------------------------------------------------------------------------------------
+    def run(self) -> dict:
+        mc, state, position = self._start()
+        model, eval_model = UniPR3D(mc), UniPR3D(mc)
+        step = int(state.step)
+        stop = StopRequest()
+        stage = next((s for s in self.stages if s.start <= step < s.end), self.stages[-1])
+        state, step_fn, schedule = self._enter_stage(state, stage, model)
+        iterator, position = self._epoch_iterator(position, model, state)
+        images_per_step = self.data.images_per_step(self.config.batch_size)
+        bar = tqdm(total=self.total_steps, initial=step, desc="train", unit="step",
+                   disable=jax.process_index() != 0)
+        status = FINISHED
+        try:
+            while step < self.total_steps:
+                if step == stage.end:
+                    stage = self.stages[stage.index + 1]
+                    state, step_fn, schedule = self._enter_stage(state, stage, model)
+                batch, iterator, position = self._next_batch(iterator, position, model, state)
+                start = time.perf_counter()
+                state, metrics = step_fn(state, global_batch(self.mesh, batch))
+                metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+                elapsed = time.perf_counter() - start
+                step += 1
+                self._guard(state, metrics, step)
+                lr = float(schedule(int(metrics["optimizer_step"])))  # for the next update
+                record = dict(loss=metrics["loss"], lr=lr, grad_norm=metrics["grad_norm"], step_seconds=elapsed,
+                              images_per_second=images_per_step / elapsed, skipped=int(state.skipped),
+                              **{k: v for k, v in metrics.items() if k not in ("loss", "grad_norm", "finite")})
+                if step % self.config.log_every_steps == 0 or step == self.total_steps:
+                    self.log.write(step, "train", record)
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(metrics['loss']):.4f}", lr=f"{lr:.2e}", s=f"{elapsed:.2f}",
+                                img_s=f"{images_per_step / elapsed:.1f}")
+                position["iterator"] = iterator.get_state()
+                self.checkpoints.save(step, state, position)
+                if self._validation_due(step):
+                    self._validate(eval_model, state, step)
+                if stop:
+                    status = INTERRUPTED
+                    self.checkpoints.save(step, state, position, force=True)
+                    break
+            else:
+                self.checkpoints.save(step, state, position, force=True)
+            self.checkpoints.wait()
+        finally:
+            bar.close()
+            stop.restore_handlers()
+        if status == FINISHED:
+            self._validate(eval_model, state, step)
+            self._export(mc, state)
+        self.checkpoints.close()
+        self.log.close()
+        return {"status": status, "step": step, "skipped": int(state.skipped), "state": state, "model": eval_model}
+
+    def _epoch_iterator(self, position: dict, model, state):
+        mined = position.get("mined")
+        if mined is None and self.config.mining.cached and position["iterator"] is None:
+            mined = self._mine(model, state, position["epoch"])
+        iterator = self.data.epoch(position["epoch"], None if mined is None else np.asarray(mined))
+        if position["iterator"] is not None:
+            iterator.set_state(position["iterator"])
+        return iterator, dict(position, mined=mined)
+
+    def _next_batch(self, iterator, position, model, state):
+        try:
+            return next(iterator), iterator, position
+        except StopIteration:
+            position = {"epoch": position["epoch"] + 1, "iterator": None, "mined": None}
+            iterator, position = self._epoch_iterator(position, model, state)
+            return next(iterator), iterator, position
+
+    def _mine(self, model, state, epoch: int) -> list:
+        c = self.config
+        eval_model = UniPR3D(model.config)
+        mined = mining.mine_negatives(eval_model, state.variables, self.mesh, self.data.train_set,
+                                      self.data.size_hw, c.data.num_negatives, c.mining.pool_size,
+                                      c.mining.batch_size, c.seed, epoch)
+        return mined.tolist()
+
+    def _guard(self, state: TrainState, metrics: dict, step: int) -> None:
+        if bool(metrics["finite"]):
+            return
+        streak = int(state.bad_streak)
+        _log.warning("step %d: non-finite loss or gradients (loss=%s); update skipped (%d in a row, %d in all)",
+                     step, metrics["loss"], streak, int(state.skipped))
+        if streak > self.config.max_bad_steps:
+            self.checkpoints.wait()
+            raise TrainingDiverged(
+                f"{streak} consecutive micro-batches had a non-finite loss or gradients (more than "
+                f"max_bad_steps={self.config.max_bad_steps}); stopped at step {step} without saving. The last "
+                f"checkpoint ({self.checkpoints.latest_step()}) is intact: lower optimizer.learning_rate, try "
+                "model.compute_dtype='float32', or check the data")
+
+    def _validation_due(self, step: int) -> bool:
+        every = self.config.validation.every_steps or self.data.steps_per_epoch  # 0: every epoch
+        return self.validation is not None and step < self.total_steps and step % every == 0
+
+    def _validate(self, model, state: TrainState, step: int) -> dict | None:
+        if self.validation is None:
+            return None
+        v = self.config.validation
+        size = tuple(self.config.data.image_size)
+        database = compute_descriptors(model, state.variables, self.validation, "database", size, v.batch_size)
+        queries = compute_descriptors(model, state.variables, self.validation, "queries", size, v.batch_size)
+        metrics = evaluate(self.validation, database, queries, tuple(v.ks))["metrics"]
+        recalls = {k: val for k, val in metrics.items() if k.startswith("R@")}
+        self.log.write(step, f"val/{self.validation.name}", recalls)
+        tqdm.write(f"step {step} {self.validation.name}: " + ", ".join(f"{k} {val:.1f}" for k, val in recalls.items()))
+        return recalls
+
+    def _export(self, mc: UniPR3DConfig, state: TrainState) -> None:
+        if jax.process_index() != 0:
+            return
+        target = self.workdir / "model"
+        shutil.rmtree(target, ignore_errors=True)
+        report = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
+        write_converted(target, mc, jax.device_get(state.variables), report)
+
+
+def train(config) -> dict:
+    return Run(config).run()
+
+

@@ -1,0 +1,46 @@
+"""Training metrics to a JSONL file and TensorBoard event files (tensorboardX: no TensorFlow needed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+
+
+class MetricsLog:
+    """Writes from process 0 only; `metrics.jsonl` gets one line per record, appended across resumes."""
+
+    def __init__(self, workdir: Path):
+        self._active = jax.process_index() == 0
+        if not self._active:
+            return
+        from tensorboardX import SummaryWriter
+
+        self._jsonl = open(Path(workdir) / "metrics.jsonl", "a")
+        self._tensorboard = SummaryWriter(str(Path(workdir) / "tensorboard"))
+
+    def write(self, step: int, kind: str, values: dict) -> None:
+        if not self._active:
+            return
+        values = {k: float(v) for k, v in values.items()}
+        self._jsonl.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
+        self._jsonl.flush()
+        for name, value in values.items():
+            self._tensorboard.add_scalar(f"{kind}/{name}", value, step)
+
+    def close(self) -> None:
+        if self._active:
+            self._jsonl.close()
+            self._tensorboard.close()
+
+
+def read_metrics(workdir: Path, kind: str = "train") -> list[dict]:
+    """The records of one kind, the last one kept where a resumed run wrote a step again."""
+    by_step = {}
+    path = Path(workdir) / "metrics.jsonl"
+    for line in path.read_text().splitlines():
+        record = json.loads(line)
+        if record["kind"] == kind:
+            by_step[record["step"]] = record
+    return [by_step[s] for s in sorted(by_step)]

@@ -1,0 +1,166 @@
+"""Every training setting with its default; the files in configs/ start from `base_config()` and change what their
+recipe needs. `check_config` rejects a config that cannot run before anything is loaded or compiled."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+from ml_collections import ConfigDict
+
+from unipr3d_jax.config import COMPUTE_DTYPES, PRESETS, REMAT_POLICIES, HeadConfig
+from unipr3d_jax.evaluation import DATASET_FOLDERS
+from unipr3d_jax.training.data import KINDS
+from unipr3d_jax.training.optimizer import SCHEDULES
+from unipr3d_jax.training.step import LOSSES
+
+
+def base_config() -> ConfigDict:
+    c = ConfigDict()
+    c.workdir = "runs/train"  # checkpoints, metrics, the resolved config and the exported model; resumed from
+    c.seed = 0
+    c.distributed = False  # call jax.distributed.initialize() first (multi-host)
+    c.batch_size = 3  # global micro-batch: MSLS queries (each with its positives and negatives) or GSV places
+    c.grad_accumulation = 1  # micro-batches per optimiser update
+    c.max_steps = 0  # stop after this many micro-batches (0: run every stage to the end)
+    c.max_bad_steps = 10  # consecutive non-finite micro-batches tolerated before the run stops
+    c.log_every_steps = 10
+
+    c.data = ConfigDict(dict(
+        kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
+        negative_radius=25.0, num_positives=2, num_negatives=8, queries_per_epoch=4000, images_per_place=4,
+        augment=True, workers=0, on_bad_image="raise"))
+    c.model = ConfigDict(dict(
+        size="vggt_1b",  # backbone preset for random init; weights in init.backbone fix the sizes instead
+        backbone=ConfigDict(),  # BackboneConfig field overrides of the preset (random init only)
+        lora_rank=8, lora_alpha=16.0, lora_dropout=0.1,
+        heads=ConfigDict(dataclasses.asdict(HeadConfig())),
+        compute_dtype="float32", remat="none", attention_implementation=""))
+    c.init = ConfigDict(dict(
+        backbone="",  # converted VGGT directory or VGGT checkpoint: the aggregator (DINOv2 included)
+        heads="",  # a UniPR-3D model (converted, released or exported by a run) whose heads start the training
+        stored_lora="apply",
+        random=False))  # allow random initialisation of everything init.backbone would give (tests, demos)
+    c.loss = ConfigDict(dict(name="semi_hard_triplet", margin=0.1, epsilon=0.1, alpha=1.0, beta=50.0, base=0.0))
+    c.optimizer = ConfigDict(dict(
+        learning_rate=1e-5, weight_decay=9.5e-9, b1=0.9, b2=0.999, eps=1e-8, schedule="linear",
+        end_factor=0.2, decay_steps=4000, warmup_epochs=0.5,
+        total_steps=0))  # warmup_cosine: optimiser updates to decay over (0: the stage's length)
+    # Each stage trains some variables for some epochs, with its own optimiser and schedule.
+    c.stages = [ConfigDict(dict(name="heads_lora", epochs=8, trainable=("heads", "lora")))]
+    c.mesh = ConfigDict(dict(
+        devices=0,  # how many of the devices to use (0: all)
+        model=1))  # devices per parameter copy; the others split the batch
+    c.checkpoint = ConfigDict(dict(every_steps=500, keep=3))
+    c.validation = ConfigDict(dict(
+        dataset="", data_root="", sequence_length=5,
+        every_steps=0,  # 0: at the end of every epoch
+        ks=(1, 5, 10), batch_size=4))
+    c.mining = ConfigDict(dict(
+        cached=False,  # refresh hard negatives from a cached candidate pool at every epoch (MSLS only)
+        pool_size=1000, batch_size=4))
+    return c
+
+
+def apply_variants(config: ConfigDict, variant: str, variants: dict) -> ConfigDict:
+    """Applies comma-separated named changes (the part after ':' in --config), in order."""
+    for name in [v.strip() for v in variant.split(",") if v.strip()]:
+        if name not in variants:
+            raise ValueError(f"unknown config variant {name!r}; choose from {sorted(variants)}")
+        variants[name](config)
+    return config
+
+
+def _fail(key: str, problem: str):
+    raise ValueError(f"config.{key}: {problem}")
+
+
+def check_config(config: ConfigDict, device_count: int | None = None) -> None:
+    """Every check that needs no data or weights; raises naming the key to fix."""
+    devices = jax.device_count() if device_count is None else device_count
+    if not 0 <= config.mesh.devices <= devices:
+        _fail("mesh.devices", f"must be between 0 (all) and the {devices} devices, got {config.mesh.devices}")
+    devices = config.mesh.devices or devices
+    d, m = config.data, config.model
+    if d.kind not in KINDS:
+        _fail("data.kind", f"must be one of {KINDS}, got {d.kind!r}")
+    if m.size not in PRESETS:
+        _fail("model.size", f"must be one of {sorted(PRESETS)}, got {m.size!r}")
+    patch = m.backbone.get("patch_size", 14)
+    if len(d.image_size) != 2 or any(int(s) != s or s < patch or s % patch for s in d.image_size):
+        _fail("data.image_size", f"must be (height, width), positive multiples of the patch size {patch}; "
+                                 f"got {tuple(d.image_size)}")
+    if d.sequence_length < 1:
+        _fail("data.sequence_length", f"must be >= 1, got {d.sequence_length}")
+    if config.batch_size < 1:
+        _fail("batch_size", f"must be >= 1, got {config.batch_size}")
+    if config.mesh.model < 1 or devices % config.mesh.model:
+        _fail("mesh.model", f"must divide the {devices} devices, got {config.mesh.model}")
+    data_devices = devices // config.mesh.model
+    if config.batch_size % data_devices:
+        _fail("batch_size", f"{config.batch_size} is not divisible by the {data_devices} devices of the data axis")
+    if config.grad_accumulation < 1:
+        _fail("grad_accumulation", f"must be >= 1, got {config.grad_accumulation}")
+    if config.loss.name not in LOSSES:
+        _fail("loss.name", f"must be one of {LOSSES}, got {config.loss.name!r}")
+    if d.kind == "msls" and config.loss.name == "semi_hard_triplet" and (d.num_positives < 1 or d.num_negatives < 1):
+        _fail("data.num_negatives", "the triplet loss needs at least one positive and one negative per query")
+    if config.optimizer.schedule not in SCHEDULES:
+        _fail("optimizer.schedule", f"must be one of {SCHEDULES}, got {config.optimizer.schedule!r}")
+    if m.compute_dtype not in COMPUTE_DTYPES:
+        _fail("model.compute_dtype", f"must be one of {COMPUTE_DTYPES}, got {m.compute_dtype!r}")
+    if m.remat not in REMAT_POLICIES:
+        _fail("model.remat", f"must be one of {REMAT_POLICIES}, got {m.remat!r}")
+    if not config.stages:
+        _fail("stages", "needs at least one stage")
+    for i, stage in enumerate(config.stages):
+        if set(stage) != {"name", "epochs", "trainable"} or stage["epochs"] <= 0 or not stage["trainable"]:
+            _fail(f"stages[{i}]", f"needs name, epochs > 0 and a non-empty trainable list, got {dict(stage)}")
+    if config.mining.cached and d.kind != "msls":
+        _fail("mining.cached", "cached hard-negative mining is for MSLS sequences only")
+    if config.mining.cached and config.mining.batch_size % data_devices:
+        _fail("mining.batch_size", f"{config.mining.batch_size} is not divisible by the {data_devices} devices "
+                                   "of the data axis")
+    v = config.validation
+    if v.dataset and v.dataset not in DATASET_FOLDERS:
+        _fail("validation.dataset", f"unknown dataset {v.dataset!r}; choose from {sorted(DATASET_FOLDERS)}")
+    check_paths(config)
+
+
+def check_paths(config: ConfigDict) -> None:
+    """Data and weights must exist (before minutes of loading or compiling are spent)."""
+    if not config.data.root:
+        _fail("data.root", f"set it to the {config.data.kind} dataset folder")
+    if not Path(config.data.root).is_dir():
+        _fail("data.root", f"{config.data.root} is not a directory")
+    init = config.init
+    if not init.backbone and not init.random:
+        _fail("init.backbone", "set it to converted VGGT weights (python -m unipr3d_jax.convert "
+                               "model.safetensors converted/vggt_1b), or set init.random=True to train from scratch")
+    for key in ("backbone", "heads"):
+        path = init[key]
+        if path and not Path(path).exists():
+            _fail(f"init.{key}", f"{path} does not exist")
+    v = config.validation
+    if v.dataset:
+        root = Path(v.data_root) / DATASET_FOLDERS[v.dataset]
+        if not v.data_root or not root.is_dir():
+            _fail("validation.data_root", f"{v.dataset} is read from <data_root>/{DATASET_FOLDERS[v.dataset]}, "
+                                          f"which does not exist (data_root={v.data_root!r})")
+
+
+def tiny_model(c: ConfigDict) -> None:
+    """A model small enough to train on a laptop CPU in minutes, with every part of the real one."""
+    c.model.size = "tiny"
+    c.model.backbone = ConfigDict(dict(embed_dim=32, num_heads=2, dino_num_heads=2))
+    c.model.lora_rank = min(c.model.lora_rank, 4)
+    c.model.lora_alpha = 2.0 * c.model.lora_rank
+    c.model.heads = ConfigDict(dict(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32,
+                                    token_mid_dim=16, token_post_hidden_dim=16, token_dim=16, dropout=0.3,
+                                    sinkhorn_iters=3))
+    c.data.image_size = (56, 70)
+    c.init.random = True
+    c.checkpoint.every_steps = 20
+    c.log_every_steps = 1
+    c.validation.batch_size = 8
