@@ -13,6 +13,7 @@ from absl import app, logging
 from ml_collections import config_flags
 
 from unipr3d_jax.training.loop import INTERRUPTED, train
+from unipr3d_jax.training.settings import ConfigError
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "training settings (configs/seq5.py, configs/single_gsv.py)")
 
@@ -23,7 +24,11 @@ def main(argv) -> int:
     if _CONFIG.value is None:
         raise app.UsageError("--config is required, e.g. --config configs/seq5.py")
     logging.set_verbosity(logging.WARNING)  # Orbax reports every save at INFO
-    result = train(_CONFIG.value)
+    try:
+        result = train(_CONFIG.value)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     print(f"{result['status']} at step {result['step']} ({result['skipped']} non-finite micro-batches skipped)")
     return 143 if result["status"] == INTERRUPTED else 0
 

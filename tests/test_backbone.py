@@ -97,6 +97,6 @@ def test_random_init_matches_config_and_converter_tree():
     shapes = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables).items()}
     assert shapes == target_shapes(config)
     assert shapes[("params", "frame_blocks_2", "mlp", "fc1", "kernel")] == (64, 256)
-    out = model.apply(variables, _images(1, 2))
+    out = jax.jit(model.apply)(variables, _images(1, 2))
     assert out["layers"].shape == (1, 1, 2, 5 + 6, 128)
     assert np.isfinite(out["layers"]).all()

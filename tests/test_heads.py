@@ -45,7 +45,7 @@ def test_dino_head_with_gradient(golden):
     tokens = golden["headA.input_tokens"]
     out = head.apply(variables, tokens)
     np.testing.assert_allclose(out, golden["headA.output"], atol=BOUND, rtol=0)
-    grad = jax.grad(lambda t: (head.apply(variables, t) * golden["headA.grad_weights"]).sum())(tokens)
+    grad = jax.jit(jax.grad(lambda t: (head.apply(variables, t) * golden["headA.grad_weights"]).sum()))(tokens)
     np.testing.assert_allclose(grad, golden["headA.grad_input_tokens"], atol=BOUND, rtol=0)
     ot = out[:, :128].reshape(2, 16, 8)
     np.testing.assert_allclose(np.linalg.norm(ot, axis=1), 1.0, atol=1e-6)  # every cluster block is unit norm

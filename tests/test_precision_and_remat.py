@@ -15,12 +15,13 @@ HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_d
 
 @pytest.fixture(scope="module")
 def setup():
-    config = UniPR3DConfig(preset("tiny", lora_rank=4), HEADS)
+    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1,
+                                  lora_rank=4), HEADS)
     _, variables = init_unipr3d(config, jax.random.key(0))
     # Non-zero adapters, so the LoRA path is exercised too.
     variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(1), a.shape) * 0.1,
                                      variables["lora"])
-    images = jax.random.uniform(jax.random.key(2), (2, 3, 42, 56, 3))
+    images = jax.random.uniform(jax.random.key(2), (2, 2, 28, 42, 3))
     return config, variables, images
 
 
@@ -30,22 +31,28 @@ def _variant(config, **changes):
 
 def test_bfloat16_compute_stays_close_to_float32(setup):
     config, variables, images = setup
-    reference = _variant(config).apply(variables, images)
-    low = _variant(config, compute_dtype="bfloat16").apply(variables, images)
+    reference = jax.jit(_variant(config).apply)(variables, images)
+    low = jax.jit(_variant(config, compute_dtype="bfloat16").apply)(variables, images)
     assert low.dtype == jnp.float32
     cosine = jnp.sum(reference * low, -1) / (jnp.linalg.norm(reference, axis=-1) * jnp.linalg.norm(low, axis=-1))
     assert float(cosine.min()) >= 0.999
     assert float(jnp.abs(reference - low).max()) > 1e-6  # it really computed in bfloat16
 
 
+def _lora_gradients(config, variables, images, **changes):
+    model = _variant(config, **changes)
+    return jax.jit(jax.grad(lambda lora: jnp.sum(model.apply({**variables, "lora": lora}, images) ** 2)))(
+        variables["lora"])
+
+
+@pytest.fixture(scope="module")
+def stored_gradients(setup):
+    return _lora_gradients(*setup)
+
+
 @pytest.mark.parametrize("policy", ["full", "dots"])
-def test_remat_gives_the_same_gradients(setup, policy):
-    config, variables, images = setup
-
-    def loss(lora, model):
-        return jnp.sum(model.apply({**variables, "lora": lora}, images) ** 2)
-
-    stored = jax.jit(jax.grad(loss), static_argnums=1)(variables["lora"], _variant(config))
-    recomputed = jax.jit(jax.grad(loss), static_argnums=1)(variables["lora"], _variant(config, remat=policy))
-    for a, b in zip(jax.tree.leaves(stored), jax.tree.leaves(recomputed)):
+def test_remat_gives_the_same_gradients(setup, stored_gradients, policy):
+    recomputed = _lora_gradients(*setup, remat=policy)
+    for a, b in zip(jax.tree.leaves(stored_gradients), jax.tree.leaves(recomputed)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    assert max(float(jnp.abs(a).max()) for a in jax.tree.leaves(stored_gradients)) > 0

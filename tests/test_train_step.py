@@ -29,7 +29,8 @@ TRIPLET = ConfigDict(dict(name="semi_hard_triplet", margin=0.1))
 
 @pytest.fixture(scope="module")
 def setup():
-    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, lora_rank=2), HEADS)
+    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1,
+                                  lora_rank=2), HEADS)
     _, variables = init_unipr3d(config, jax.random.key(0))
     model = UniPR3D(config)
     # 8 queries, each [query, 2 positives, 1 negative], sequences of 2 frames of 28x42.
@@ -40,7 +41,7 @@ def setup():
 _compiled = {}
 
 
-def _train(model, variables, images, mesh, accumulation=1, groups=("heads", "lora")):
+def _train(model, variables, images, mesh, accumulation=2, groups=("heads", "lora")):
     """Trains on each batch in turn; the compiled step is shared by every call with the same mesh and optimiser."""
     optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), accumulation)
     paths = trainable_paths(variables, groups)
@@ -64,7 +65,7 @@ def _assert_same(a, b, atol):
 
 @pytest.fixture(scope="module")
 def one_device(setup):
-    return _train(*setup, make_mesh(1, jax.devices()[:1]))
+    return _train(*setup, make_mesh(1, jax.devices()[:1]))  # 3 micro-batches: one update, one accumulated
 
 
 def test_eight_devices_give_the_one_device_parameters(setup, one_device):
@@ -76,7 +77,8 @@ def test_eight_devices_give_the_one_device_parameters(setup, one_device):
     np.testing.assert_allclose(losses, one_device[1], atol=1e-5)
     _assert_same(state.variables, one_device[0].variables, 2e-6)
     # The adapters moved from their zero start, so the comparison is not vacuous.
-    assert float(jnp.abs(one_device[0].variables["lora"]["aggregator"]["global_blocks_1"]["mlp"]["fc2"]["lora_B"]).max()) > 1e-4
+    lora_b = one_device[0].variables["lora"]["aggregator"]["global_blocks_0"]["mlp"]["fc2"]["lora_B"]
+    assert float(jnp.abs(lora_b).max()) > 1e-4
 
 
 def test_parameter_sharding_over_a_model_axis_gives_the_same_parameters(setup, one_device):
@@ -91,7 +93,8 @@ def test_frozen_variables_do_not_move(setup, one_device):
     model, variables, _ = setup
     trained = one_device[0].variables
     _assert_same(trained["params"]["aggregator"], variables["params"]["aggregator"], 0)
-    assert not np.allclose(trained["params"]["geo_salad_head"]["dust_bin"], variables["params"]["geo_salad_head"]["dust_bin"])
+    dust_bin = (trained["params"]["geo_salad_head"]["dust_bin"], variables["params"]["geo_salad_head"]["dust_bin"])
+    assert not np.allclose(*dust_bin)
 
 
 def test_non_finite_micro_batch_is_not_applied(setup):
@@ -102,15 +105,15 @@ def test_non_finite_micro_batch_is_not_applied(setup):
     state, losses = _train(model, variables, bad[:2], mesh)
     clean, _ = _train(model, variables, images[:1], mesh)
     assert np.isnan(losses[1]) and int(state.bad_streak) == 1 and int(state.skipped) == 1
-    assert int(state.step) == 2 and int(state.opt_state.gradient_step) == 1
+    assert int(state.step) == 2 and int(state.opt_state.mini_step) == 1  # the bad one was not accumulated
     _assert_same(state.variables, clean.variables, 0)
     _assert_same(state.opt_state, clean.opt_state, 0)
 
 
-def test_accumulation_applies_one_update_every_k(setup):
+def test_accumulation_applies_one_update_every_k(setup, one_device):
     model, variables, images = setup
     mesh = make_mesh(1, jax.devices()[:1])
-    state, _ = _train(model, variables, images[:2], mesh, accumulation=2)
-    assert int(state.opt_state.gradient_step) == 1
-    half, _ = _train(model, variables, images[:1], mesh, accumulation=2)
+    half, _ = _train(model, variables, images[:1], mesh)
     _assert_same(half.variables, variables, 0)  # nothing applied after one micro-batch of two
+    assert int(half.opt_state.gradient_step) == 0
+    assert int(one_device[0].opt_state.gradient_step) == 1 and int(one_device[0].opt_state.mini_step) == 1

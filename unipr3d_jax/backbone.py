@@ -128,4 +128,4 @@ def init_backbone(config: BackboneConfig, rng, image_hw: tuple[int, int] = (28, 
     """Random parameters for a backbone of this config (frames >= 2 so both token slots are used)."""
     model = VGGTBackbone(config)
     images = jnp.zeros((1, frames) + tuple(image_hw) + (3,), jnp.float32)
-    return model, model.init(rng, images)
+    return model, jax.jit(model.init)(rng, images)

@@ -82,7 +82,8 @@ class BackboneConfig:
             raise ValueError(f"BackboneConfig.attention_implementation must be one of {ATTENTION_IMPLEMENTATIONS}, "
                              f"got {self.attention_implementation!r}")
         if self.compute_dtype not in COMPUTE_DTYPES:
-            raise ValueError(f"BackboneConfig.compute_dtype must be one of {COMPUTE_DTYPES}, got {self.compute_dtype!r}")
+            raise ValueError(f"BackboneConfig.compute_dtype must be one of {COMPUTE_DTYPES}, "
+                             f"got {self.compute_dtype!r}")
         if self.remat not in REMAT_POLICIES:
             raise ValueError(f"BackboneConfig.remat must be one of {REMAT_POLICIES}, got {self.remat!r}")
 

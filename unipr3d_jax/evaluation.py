@@ -56,7 +56,7 @@ def load_dataset(name: str, data_root, sequence_length: int = 5) -> PlaceSet:
 
 
 @functools.lru_cache(maxsize=4)
-def _jitted_apply(model):
+def jitted_apply(model):
     """One compiled forward per model, shared by the database and query passes of every dataset."""
     return jax.jit(model.apply)
 
@@ -65,7 +65,7 @@ def compute_descriptors(model, variables, places: PlaceSet, part: str, size_hw, 
                         store_path: Path | None = None, store_dtype=np.float32) -> np.ndarray:
     """Descriptors of the database or the queries in order; written to a memory-mapped file if `store_path`."""
     items = getattr(places, part)
-    describe = _jitted_apply(model)
+    describe = jitted_apply(model)
     dim = model.config.descriptor_dim
     store = DescriptorStore(store_path, len(items), dim, store_dtype) if store_path else None
     rows = []

@@ -22,16 +22,26 @@ class TrainCheckpoints:
     def __init__(self, directory: Path, every_steps: int, keep: int):
         if every_steps < 1 or keep < 1:
             raise ValueError(f"checkpoint.every_steps and checkpoint.keep must be >= 1, got {every_steps}, {keep}")
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=every_steps, create=True)
+        # Asynchronous saves copy device arrays to host memory before training goes on; on CPU that "copy" can be
+        # a view of a buffer the next (donating) step reuses, so CPU runs save synchronously.
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                               enable_async_checkpointing=jax.default_backend() != "cpu")
         self._manager = ocp.CheckpointManager(Path(directory).absolute(), options=options)
+        self._every = every_steps
+        self._last_saved = self._manager.latest_step()
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
     def save(self, step: int, state: TrainState, data_state: dict, force: bool = False) -> bool:
-        """Starts a save (asynchronously) if this step is due or `force`; returns whether it did."""
-        return self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                                data=ocp.args.JsonSave(data_state)), force=force)
+        """Starts a save (asynchronously) at every `every_steps`-th step, or when `force`d, unless this step is
+        saved already; returns whether it did."""
+        if step == self._last_saved or not (force or step % self._every == 0):
+            return False
+        self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                         data=ocp.args.JsonSave(data_state)), force=True)
+        self._last_saved = step
+        return True
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict]:
         """The state at `step` with the structure, dtypes and shardings of `like`, and the data position."""

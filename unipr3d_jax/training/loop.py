@@ -118,16 +118,21 @@ class Run:
             state = new_state(variables, optimizer, paths, self.config.seed)
             state = jax.device_put(state, state_sharding(self.mesh, state))
             return mc, state, {"epoch": 0, "iterator": None, "mined": None}
+        return self.restore(latest)
+
+    def restore(self, step: int):
+        """(model config, state, data position) of this run's checkpoint at `step`."""
+        model_config_path = self.workdir / MODEL_CONFIG_FILE
         mc = config_from_json(model_config_path.read_text(), str(model_config_path))
-        stage = stage_producing(self.stages, latest)
+        stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
         abstract_vars = jax.eval_shape(lambda: init_unipr3d(mc, jax.random.PRNGKey(0))[1])
         paths = trainable_paths(abstract_vars, stage.trainable)
         like = jax.eval_shape(lambda: new_state(abstract_vars, optimizer, paths, 0))
         like = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), like,
                             state_sharding(self.mesh, like))
-        state, position = self.checkpoints.restore(latest, like)
-        _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", latest)
+        state, position = self.checkpoints.restore(step, like)
+        _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
         return mc, state, position
 
     def _enter_stage(self, state: TrainState, stage: Stage, model):
@@ -137,20 +142,19 @@ class Run:
             trainable, _ = split_variables(state.variables, paths)
             state = state.replace(opt_state=jax.jit(optimizer.init)(trainable))
             state = jax.device_put(state, state_sharding(self.mesh, state))
-        step_fn = compile_train_step(self.mesh, state, model=model, loss_fn=loss_function(self.config.loss, self.config.data.num_positives), optimizer=optimizer,
-                                     paths=paths)
+        loss_fn = loss_function(self.config.loss, self.config.data.num_positives)
+        step_fn = compile_train_step(self.mesh, state, model=model, loss_fn=loss_fn, optimizer=optimizer, paths=paths)
         return state, step_fn, schedule
 
     # --- loop --------------------------------------------------------------------------------------------------
     def run(self) -> dict:
         mc, state, position = self._start()
-        model, eval_model = UniPR3D(mc), UniPR3D(mc)
+        model = UniPR3D(mc)
         step = int(state.step)
         stop = StopRequest()
         stage = next((s for s in self.stages if s.start <= step < s.end), self.stages[-1])
         state, step_fn, schedule = self._enter_stage(state, stage, model)
         iterator, position = self._epoch_iterator(position, model, state)
-        images_per_step = self.data.images_per_step(self.config.batch_size)
         bar = tqdm(total=self.total_steps, initial=step, desc="train", unit="step",
                    disable=jax.process_index() != 0)
         status = FINISHED
@@ -163,22 +167,13 @@ class Run:
                 start = time.perf_counter()
                 state, metrics = step_fn(state, global_batch(self.mesh, batch))
                 metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-                elapsed = time.perf_counter() - start
                 step += 1
                 self._guard(state, metrics, step)
-                lr = float(schedule(int(metrics["optimizer_step"])))  # for the next update
-                record = dict(loss=metrics["loss"], lr=lr, grad_norm=metrics["grad_norm"], step_seconds=elapsed,
-                              images_per_second=images_per_step / elapsed, skipped=int(state.skipped),
-                              **{k: v for k, v in metrics.items() if k not in ("loss", "grad_norm", "finite")})
-                if step % self.config.log_every_steps == 0 or step == self.total_steps:
-                    self.log.write(step, "train", record)
-                bar.update(1)
-                bar.set_postfix(loss=f"{float(metrics['loss']):.4f}", lr=f"{lr:.2e}", s=f"{elapsed:.2f}",
-                                img_s=f"{images_per_step / elapsed:.1f}")
+                self._report(step, metrics, time.perf_counter() - start, schedule, int(state.skipped), bar)
                 position["iterator"] = iterator.get_state()
                 self.checkpoints.save(step, state, position)
                 if self._validation_due(step):
-                    self._validate(eval_model, state, step)
+                    self._validate(model, state, step)
                 if stop:
                     status = INTERRUPTED
                     self.checkpoints.save(step, state, position, force=True)
@@ -190,11 +185,22 @@ class Run:
             bar.close()
             stop.restore_handlers()
         if status == FINISHED:
-            self._validate(eval_model, state, step)
+            self._validate(model, state, step)
             self._export(mc, state)
-        self.checkpoints.close()
-        self.log.close()
-        return {"status": status, "step": step, "skipped": int(state.skipped), "state": state, "model": eval_model}
+        return {"status": status, "step": step, "skipped": int(state.skipped), "state": state, "model": model}
+
+    def _report(self, step: int, metrics: dict, seconds: float, schedule, skipped: int, bar) -> None:
+        """The progress bar every step; the metrics log every log_every_steps."""
+        lr = float(schedule(int(metrics["optimizer_step"])))  # what the next update will use
+        images_per_second = self.data.images_per_step(self.config.batch_size) / seconds
+        if step % self.config.log_every_steps == 0 or step == self.total_steps:
+            self.log.write(step, "train", dict(
+                loss=metrics["loss"], lr=lr, grad_norm=metrics["grad_norm"], step_seconds=seconds,
+                images_per_second=images_per_second, skipped=skipped,
+                **{k: v for k, v in metrics.items() if k not in ("loss", "grad_norm", "finite")}))
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(metrics['loss']):.4f}", lr=f"{lr:.2e}", s=f"{seconds:.2f}",
+                        img_s=f"{images_per_second:.1f}")
 
     def _epoch_iterator(self, position: dict, model, state):
         mined = position.get("mined")
@@ -215,8 +221,7 @@ class Run:
 
     def _mine(self, model, state, epoch: int) -> list:
         c = self.config
-        eval_model = UniPR3D(model.config)
-        mined = mining.mine_negatives(eval_model, state.variables, self.mesh, self.data.train_set,
+        mined = mining.mine_negatives(model, state.variables, self.mesh, self.data.train_set,
                                       self.data.size_hw, c.data.num_negatives, c.mining.pool_size,
                                       c.mining.batch_size, c.seed, epoch)
         return mined.tolist()
@@ -252,6 +257,10 @@ class Run:
         tqdm.write(f"step {step} {self.validation.name}: " + ", ".join(f"{k} {val:.1f}" for k, val in recalls.items()))
         return recalls
 
+    def close(self) -> None:
+        self.checkpoints.close()
+        self.log.close()
+
     def _export(self, mc: UniPR3DConfig, state: TrainState) -> None:
         if jax.process_index() != 0:
             return
@@ -262,6 +271,10 @@ class Run:
 
 
 def train(config) -> dict:
-    return Run(config).run()
+    run = Run(config)
+    try:
+        return run.run()
+    finally:
+        run.close()
 
 

@@ -10,6 +10,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from unipr3d_jax.data.pipelines import LoadFrames, pad_batch
+from unipr3d_jax.evaluation import jitted_apply
 from unipr3d_jax.data.pipelines import mine_hard_negatives as nearest_outside_radius
 from unipr3d_jax.training.step import global_batch
 
@@ -18,7 +19,7 @@ def describe(model, variables, mesh, root, items, size_hw, batch_size: int, desc
     """Descriptors (len(items), D) in order; each global batch is split over the data axis and every process
     loads only its rows."""
     load = LoadFrames(root, tuple(size_hw))
-    forward = jax.jit(model.apply)
+    forward = jitted_apply(model)
     processes, index = jax.process_count(), jax.process_index()
     if batch_size % processes:
         raise ValueError(f"mining.batch_size={batch_size} must be divisible by the {processes} processes")
@@ -26,6 +27,7 @@ def describe(model, variables, mesh, root, items, size_hw, batch_size: int, desc
     rows = []
     for start in tqdm(range(0, len(items), batch_size), desc=desc, unit="batch", disable=index != 0):
         mine = items[start + index * local:start + (index + 1) * local]
+        # A process with no rows left in the last batch still takes part, with a padding-only batch.
         batch = pad_batch([{"images": load(paths)} for paths in mine] or [{"images": load(items[0])}], local)
         if not mine:
             batch["valid"][:] = False

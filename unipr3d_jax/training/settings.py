@@ -72,8 +72,12 @@ def apply_variants(config: ConfigDict, variant: str, variants: dict) -> ConfigDi
     return config
 
 
+class ConfigError(ValueError):
+    """A setting that cannot work; the message names the key."""
+
+
 def _fail(key: str, problem: str):
-    raise ValueError(f"config.{key}: {problem}")
+    raise ConfigError(f"config.{key}: {problem}")
 
 
 def check_config(config: ConfigDict, device_count: int | None = None) -> None:
@@ -153,7 +157,7 @@ def check_paths(config: ConfigDict) -> None:
 def tiny_model(c: ConfigDict) -> None:
     """A model small enough to train on a laptop CPU in minutes, with every part of the real one."""
     c.model.size = "tiny"
-    c.model.backbone = ConfigDict(dict(embed_dim=32, num_heads=2, dino_num_heads=2))
+    c.model.backbone = ConfigDict(dict(embed_dim=32, num_heads=2, dino_num_heads=2, depth=2, dino_depth=2))
     c.model.lora_rank = min(c.model.lora_rank, 4)
     c.model.lora_alpha = 2.0 * c.model.lora_rank
     c.model.heads = ConfigDict(dict(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32,

@@ -1,0 +1,218 @@
+"""Training end to end on generated street worlds in the real MSLS and GSV-Cities layouts: exact resume after a
+SIGKILL, the loss falling, stages, cached mining, validation, export, and configs that fail before compiling."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from unipr3d_jax import load_unipr3d
+from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
+from unipr3d_jax.training.checkpoints import TrainCheckpoints
+from unipr3d_jax.training.loop import Run
+from unipr3d_jax.training.metrics_log import read_metrics
+from unipr3d_jax.training.model_init import initial_model
+from unipr3d_jax.training.settings import check_config
+
+REPO = Path(__file__).parent.parent
+SIZE = (56, 70)
+
+
+def _load_config(path: str, variant: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("config_file", REPO / path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(variant)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world")
+    write_msls(root / "msls", cities=("trondheim", "cph", "sf"), frames=40, spacing=3.0, sequence_length=20,
+               size_hw=SIZE, workers=2)
+    write_gsv_cities(root / "gsv", cities=("Bangkok",), places=12, size_hw=SIZE, workers=2)
+    return root
+
+
+def _command(world, workdir, steps):
+    return [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs/seq5.py") + ":tiny",
+            f"--config.data.root={world / 'msls'}", "--config.data.cities=('trondheim',)",
+            f"--config.workdir={workdir}", f"--config.max_steps={steps}", "--config.checkpoint.every_steps=4",
+            "--config.validation.dataset=", "--config.mesh.devices=1", "--config.model.backbone.depth=1",
+            "--config.model.backbone.dino_depth=1"]
+
+
+# These runs are compared only with each other: LLVM's lowest optimisation level halves their compile time.
+FAST_COMPILE = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0")
+
+
+def _start(world, workdir, steps, **kwargs):
+    return subprocess.Popen(_command(world, workdir, steps), env=FAST_COMPILE, **kwargs)
+
+
+def _wait_for_checkpoint(process, directory, step):
+    deadline = time.monotonic() + 300
+    while not (directory / str(step)).is_dir() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def _variables(workdir):
+    return traverse_util.flatten_dict(jax.device_get(load_unipr3d(workdir / "model")[1]))
+
+
+def _largest_lora_b(state) -> float:
+    flat = traverse_util.flatten_dict(jax.device_get(state.variables["lora"]))
+    return max(float(np.abs(v).max()) for p, v in flat.items() if p[-1] == "lora_B")
+
+
+def test_resume_after_sigkill_is_exact(world, tmp_path):
+    straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    killed = _start(world, tmp_path / "resumed", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoints = tmp_path / "resumed" / "checkpoints"
+    _wait_for_checkpoint(killed, checkpoints, 4)
+    killed.send_signal(signal.SIGKILL)
+    assert killed.wait() == -signal.SIGKILL, "the run finished before it could be killed"
+    assert not (checkpoints / "8").exists()
+    # A save cut off half-way leaves only a temporary directory, which a resume must not take for a checkpoint.
+    partial = checkpoints / "6.orbax-checkpoint-tmp-1797000000"
+    (partial / "state").mkdir(parents=True)
+    (partial / "state" / "garbage").write_bytes(b"\x00" * 16)
+    assert TrainCheckpoints(checkpoints, 4, 3).latest_step() == 4
+
+    resumed = subprocess.run(_command(world, tmp_path / "resumed", 8), capture_output=True, text=True,
+                             env=FAST_COMPILE)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
+    output = straight.communicate()[0]
+    assert straight.returncode == 0, output
+
+    expected = read_metrics(tmp_path / "straight")
+    got = read_metrics(tmp_path / "resumed")
+    assert [r["step"] for r in got] == list(range(1, 9))
+    assert [r["loss"] for r in got] == [r["loss"] for r in expected]
+    a, b = _variables(tmp_path / "straight"), _variables(tmp_path / "resumed")
+    assert a.keys() == b.keys()
+    for path in a:
+        np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
+
+
+def test_sigterm_saves_and_stops(world, tmp_path):
+    run = _start(world, tmp_path, 200, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    checkpoints = tmp_path / "checkpoints"
+    _wait_for_checkpoint(run, checkpoints, 4)
+    run.send_signal(signal.SIGTERM)
+    stderr = run.communicate()[1]
+    assert run.returncode == 143, stderr
+    steps = sorted(int(p.name) for p in checkpoints.iterdir() if p.name.isdigit())
+    last = read_metrics(tmp_path)[-1]["step"]
+    assert steps[-1] == last and 4 <= last < 200  # saved exactly where it stopped
+    assert not (tmp_path / "model").exists()  # not exported: the run is not finished
+
+
+def test_two_stage_training_with_cached_mining_learns(world, tmp_path):
+    config = _load_config("configs/seq5.py", "tiny,two_stage,cached_mining")
+    config.model.backbone.depth = config.model.backbone.dino_depth = 1
+    config.data.root = str(world / "msls")
+    config.data.cities = ("trondheim",)
+    config.data.queries_per_epoch = 12  # 6 micro-batches of 2 per epoch
+    config.workdir = str(tmp_path / "run")
+    config.mesh.devices = 1
+    config.mining.pool_size = 20
+    config.mining.batch_size = 8
+    config.checkpoint.every_steps = 6
+    config.checkpoint.keep = 10
+    config.validation.dataset = "msls_val_seq"
+    config.validation.data_root = str(world)
+    config.validation.sequence_length = 3
+    config.validation.every_steps = 18  # once in the middle; always at the end
+    config.max_steps = 30
+    run = Run(config)
+    assert run.data.steps_per_epoch == 6 and [s.end for s in run.stages] == [6, 48]
+    result = run.run()
+    assert result["status"] == "finished" and result["step"] == 30 and result["skipped"] == 0
+
+    losses = [r["loss"] for r in read_metrics(tmp_path / "run")]
+    assert np.mean(losses[-10:]) < 0.9 * np.mean(losses[:10]), losses  # mined negatives get harder as it learns
+    # Stage 1 trained the heads alone: at its end the LoRA B matrices are still zero; stage 2 moved them.
+    _, stage_one, _ = run.restore(6)
+    assert _largest_lora_b(stage_one) == 0.0 and _largest_lora_b(result["state"]) > 0.0
+    heads_moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                               stage_one.variables["params"]["geo_salad_head"],
+                               result["state"].variables["params"]["geo_salad_head"])
+    assert max(jax.tree.leaves(heads_moved)) > 0
+    # The mined negatives lie outside each query's negative radius.
+    _, _, data_state = run.restore(30)
+    mined = np.asarray(data_state["mined"])
+    assert mined.shape == (len(run.data.train_set.places.queries), 3)
+    for q, row in enumerate(mined):
+        assert not np.isin(row, run.data.train_set.non_negatives[q]).any()
+    validation = read_metrics(tmp_path / "run", f"val/{run.validation.name}")
+    assert [r["step"] for r in validation][-1] == 30 and "R@1" in validation[-1]
+    assert (tmp_path / "run" / "tensorboard").is_dir() and (tmp_path / "run" / "config.json").is_file()
+
+
+def test_single_frame_recipe_trains_only_the_last_blocks_and_heads(world, tmp_path):
+    config = _load_config("configs/single_gsv.py", "tiny")
+    config.data.root = str(world / "gsv")
+    config.data.cities = ("Bangkok",)
+    config.workdir = str(tmp_path / "run")
+    config.mesh.devices = 1
+    config.max_steps = 3
+    config.validation.dataset = ""
+    run = Run(config)
+    start = jax.device_get(initial_model(config, jax.random.PRNGKey(config.seed + 1))[1])
+    result = run.run()
+    run.close()
+    assert result["status"] == "finished" and result["skipped"] == 0
+    before = traverse_util.flatten_dict(start)
+    after = traverse_util.flatten_dict(jax.device_get(result["state"].variables))
+    moved = {"/".join(p) for p in before if not np.array_equal(before[p], after[p])}
+    assert moved and all(p.startswith(("params/geo_salad_head", "params/dino_salad_head",
+                                       "params/aggregator/patch_embed/blocks_1/", "params/aggregator/frame_blocks_1/"))
+                         for p in moved), sorted(moved)
+    assert any("patch_embed/blocks_1/" in p for p in moved) and any("frame_blocks_1/" in p for p in moved)
+    records = read_metrics(tmp_path / "run")
+    assert len(records) == 3 and all(np.isfinite(r["loss"]) and 0 <= r["batch_acc"] <= 1 for r in records)
+
+
+def test_released_config_without_data_fails_fast_naming_the_key(tmp_path):
+    started = time.monotonic()
+    one_device = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    result = subprocess.run([sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs/seq5.py"),
+                             f"--config.workdir={tmp_path / 'run'}"], capture_output=True, text=True, env=one_device)
+    assert result.returncode != 0
+    assert "config.data.root" in result.stderr and "msls" in result.stderr
+    assert time.monotonic() - started < 60
+    assert not (tmp_path / "run").exists()  # nothing written before the config was checked
+
+
+@pytest.mark.parametrize("change, key", [
+    (lambda c: setattr(c, "batch_size", 3), "batch_size"),
+    (lambda c: setattr(c.data, "image_size", (392, 520)), "data.image_size"),
+    (lambda c: setattr(c.data, "sequence_length", 0), "data.sequence_length"),
+    (lambda c: setattr(c.init, "backbone", ""), "init.backbone"),
+    (lambda c: setattr(c.init, "backbone", "/nonexistent/vggt"), "init.backbone"),
+    (lambda c: setattr(c.mesh, "model", 3), "mesh.model"),
+    (lambda c: setattr(c.validation, "data_root", "/nonexistent"), "validation.data_root"),
+    (lambda c: setattr(c.loss, "name", "contrastive"), "loss.name"),
+])
+def test_config_errors_name_the_key_to_fix(tmp_path, change, key):
+    config = _load_config("configs/seq5.py", "")
+    config.data.root = str(tmp_path)
+    config.init.backbone = str(tmp_path)
+    config.validation.data_root = str(tmp_path)
+    (tmp_path / "msls").mkdir()
+    config.batch_size = 8
+    check_config(config, device_count=8)
+    change(config)
+    with pytest.raises(ValueError, match=f"config.{key}"):
+        check_config(config, device_count=8)
