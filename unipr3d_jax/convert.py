@@ -327,7 +327,10 @@ def write_converted(dst: str | os.PathLike, config: BackboneConfig | UniPR3DConf
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     try:
-        checkpointer = ocp.StandardCheckpointer()
+        # This process alone writes (also inside a multi-process training run, which exports from process 0).
+        alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
+                                                   active_processes={jax.process_index()})
+        checkpointer = ocp.StandardCheckpointer(multiprocessing_options=alone)
         checkpointer.save(staging / VARIABLES_DIR, variables)
         checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_json(config) + "\n")

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from unipr3d_jax.config import UniPR3DConfig
@@ -75,9 +76,8 @@ class Run:
     """One training run in a workdir (fresh or resumed)."""
 
     def __init__(self, config):
+        _initialize_distributed(config.distributed)
         check_config(config)
-        if config.distributed:
-            jax.distributed.initialize()
         self.config = config
         self.workdir = Path(config.workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -262,12 +262,24 @@ class Run:
         self.log.close()
 
     def _export(self, mc: UniPR3DConfig, state: TrainState) -> None:
+        variables = jax.device_get(state.variables) if jax.process_count() == 1 else (
+            multihost_utils.process_allgather(state.variables, tiled=True))  # every process takes part
         if jax.process_index() != 0:
             return
         target = self.workdir / "model"
         shutil.rmtree(target, ignore_errors=True)
         report = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
-        write_converted(target, mc, jax.device_get(state.variables), report)
+        write_converted(target, mc, variables, report)
+
+
+def _initialize_distributed(settings) -> None:
+    if not settings.enabled:
+        return
+    explicit = {}
+    if settings.coordinator_address:
+        explicit = dict(coordinator_address=settings.coordinator_address, num_processes=settings.num_processes,
+                        process_id=settings.process_id)
+    jax.distributed.initialize(**explicit)
 
 
 def train(config) -> dict:

@@ -20,7 +20,9 @@ def base_config() -> ConfigDict:
     c = ConfigDict()
     c.workdir = "runs/train"  # checkpoints, metrics, the resolved config and the exported model; resumed from
     c.seed = 0
-    c.distributed = False  # call jax.distributed.initialize() first (multi-host)
+    # Several hosts: jax.distributed.initialize() before anything else, with the cluster found automatically (TPU,
+    # Slurm, Open MPI) or, when coordinator_address is set, these explicit settings.
+    c.distributed = ConfigDict(dict(enabled=False, coordinator_address="", num_processes=0, process_id=-1))
     c.batch_size = 3  # global micro-batch: MSLS queries (each with its positives and negatives) or GSV places
     c.grad_accumulation = 1  # micro-batches per optimiser update
     c.max_steps = 0  # stop after this many micro-batches (0: run every stage to the end)
@@ -127,6 +129,9 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
         _fail("mining.batch_size", f"{config.mining.batch_size} is not divisible by the {data_devices} devices "
                                    "of the data axis")
     v = config.validation
+    if v.dataset and jax.process_count() > 1:
+        _fail("validation.dataset", "validation during training runs in a single process; evaluate the exported "
+                                    "model with eval.py instead, or leave it empty")
     if v.dataset and v.dataset not in DATASET_FOLDERS:
         _fail("validation.dataset", f"unknown dataset {v.dataset!r}; choose from {sorted(DATASET_FOLDERS)}")
     check_paths(config)
