@@ -2,7 +2,7 @@
 connected through jax.distributed (gloo), train the tiny recipe with cached mining; the losses and the exported
 parameters must equal those of one process with two devices.
 
-    .venv/bin/python tests/manual/two_hosts.py /tmp/two_hosts
+    .venv/bin/python tests/manual/two_hosts.py SCRATCH_DIR
 """
 
 import os
