@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from ml_collections import ConfigDict
 
@@ -29,7 +28,7 @@ from unipr3d_jax.training.step import (
     loss_function,
     make_mesh,
     new_state,
-    state_sharding,
+    place,
 )
 
 OPTIMIZER = ConfigDict(dict(learning_rate=1e-5, weight_decay=9.5e-9, b1=0.9, b2=0.999, eps=1e-8, schedule="linear",
@@ -62,7 +61,7 @@ def main() -> None:
             optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), 4)
             paths = trainable_paths(variables, ("heads", "lora"))
             state = new_state(variables, optimizer, paths, 0)
-            state = jax.device_put(state, state_sharding(mesh, state))
+            state = place(mesh, state)
             step = compile_train_step(mesh, state, model=UniPR3D(config), loss_fn=loss_function(
                 ConfigDict(dict(name="semi_hard_triplet", margin=0.1)), 2), optimizer=optimizer, paths=paths)
             batch = global_batch(mesh, {"images": images})

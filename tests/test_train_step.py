@@ -16,7 +16,7 @@ from unipr3d_jax.training.step import (
     loss_function,
     make_mesh,
     new_state,
-    state_sharding,
+    place,
 )
 
 HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_dim=32, token_mid_dim=16,
@@ -46,7 +46,7 @@ def _train(model, variables, images, mesh, accumulation=2, groups=("heads", "lor
     optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), accumulation)
     paths = trainable_paths(variables, groups)
     state = jax.tree.map(jnp.array, new_state(variables, optimizer, paths, seed=5))  # donated: copy
-    state = jax.device_put(state, state_sharding(mesh, state))
+    state = place(mesh, state)
     key = (mesh.devices.shape, accumulation)
     if key not in _compiled:
         _compiled[key] = compile_train_step(mesh, state, model=model, loss_fn=loss_function(TRIPLET, 2),

@@ -7,8 +7,6 @@ position alone (saved in the checkpoint) lets a resumed run continue with exactl
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import grain
 import jax
 import numpy as np
@@ -81,10 +79,3 @@ class TrainingData:
                              "counts would diverge); use 'raise'")
         return batches[jax.process_index()::jax.process_count()]
 
-
-def check_data_paths(config) -> None:
-    """Fails before any work when the data root is missing."""
-    if not config.root:
-        raise ValueError(f"set --config.data.root to the {config.kind} dataset folder")
-    if not Path(config.root).is_dir():
-        raise FileNotFoundError(f"data.root={config.root}: no such directory")

@@ -37,6 +37,7 @@ from unipr3d_jax.training.step import (
     loss_function,
     make_mesh,
     new_state,
+    place,
     state_sharding,
 )
 
@@ -115,8 +116,7 @@ class Run:
             stage = self.stages[0]
             optimizer, _ = self._optimizer(stage)
             paths = trainable_paths(variables, stage.trainable)
-            state = new_state(variables, optimizer, paths, self.config.seed)
-            state = jax.device_put(state, state_sharding(self.mesh, state))
+            state = place(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
             return mc, state, {"epoch": 0, "iterator": None, "mined": None}
         return self.restore(latest)
 
@@ -140,8 +140,7 @@ class Run:
         paths = trainable_paths(state.variables, stage.trainable)
         if int(state.step) == stage.start and stage.index > 0:  # a new stage: fresh optimiser for its variables
             trainable, _ = split_variables(state.variables, paths)
-            state = state.replace(opt_state=jax.jit(optimizer.init)(trainable))
-            state = jax.device_put(state, state_sharding(self.mesh, state))
+            state = place(self.mesh, state.replace(opt_state=jax.jit(optimizer.init)(trainable)))
         loss_fn = loss_function(self.config.loss, self.config.data.num_positives)
         step_fn = compile_train_step(self.mesh, state, model=model, loss_fn=loss_fn, optimizer=optimizer, paths=paths)
         return state, step_fn, schedule
@@ -244,9 +243,9 @@ class Run:
         every = self.config.validation.every_steps or self.data.steps_per_epoch  # 0: every epoch
         return self.validation is not None and step < self.total_steps and step % every == 0
 
-    def _validate(self, model, state: TrainState, step: int) -> dict | None:
+    def _validate(self, model, state: TrainState, step: int) -> None:
         if self.validation is None:
-            return None
+            return
         v = self.config.validation
         size = tuple(self.config.data.image_size)
         database = compute_descriptors(model, state.variables, self.validation, "database", size, v.batch_size)
@@ -255,7 +254,6 @@ class Run:
         recalls = {k: val for k, val in metrics.items() if k.startswith("R@")}
         self.log.write(step, f"val/{self.validation.name}", recalls)
         tqdm.write(f"step {step} {self.validation.name}: " + ", ".join(f"{k} {val:.1f}" for k, val in recalls.items()))
-        return recalls
 
     def close(self) -> None:
         self.checkpoints.close()

@@ -61,6 +61,11 @@ def state_sharding(mesh, state):
     return jax.tree.map(lambda x: leaf_sharding(mesh, np.shape(x)), state)
 
 
+def place(mesh, state):
+    """The state on the mesh, laid out by `state_sharding`."""
+    return jax.device_put(state, state_sharding(mesh, state))
+
+
 def batch_sharding(mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(DATA))
 
@@ -132,7 +137,7 @@ def compile_train_step(mesh, state: TrainState, **static) -> Callable:
 
 
 def new_state(variables: dict, optimizer, paths, seed: int) -> TrainState:
-    """The step-0 state (pure: place it with `state_sharding`)."""
+    """The step-0 state (pure: put it on the mesh with `place`)."""
     trainable, _ = split_variables(variables, paths)
     return TrainState(step=jnp.zeros((), jnp.int32), variables=variables, opt_state=optimizer.init(trainable),
                       rng=jax.random.PRNGKey(seed), bad_streak=jnp.zeros((), jnp.int32),
