@@ -7,12 +7,13 @@ import pytest
 from safetensors.numpy import load_file
 
 from unipr3d_jax.optimal_transport import (
+    aggregate_clusters,
+    cluster_assignment,
     dustbin_marginals,
     gem,
     l2_normalize,
     log_sinkhorn,
     matching_log_probs,
-    transport_aggregate,
 )
 
 BOUND = 2e-5
@@ -129,7 +130,8 @@ def test_masked_gem_is_the_gem_of_the_selected_tokens():
 def test_unipr3d_do_opt(heads_golden):
     g = {k.removeprefix("do_opt."): v for k, v in heads_golden.items() if k.startswith("do_opt.")}
     # The reference takes features (B, l, n) and scores (B, m, n); ours are token-major.
-    ours = transport_aggregate(g["features"].transpose(0, 2, 1), g["scores"].transpose(0, 2, 1), g["dust_bin"])
+    assignment = cluster_assignment(g["scores"].transpose(0, 2, 1), g["dust_bin"])
+    ours = aggregate_clusters(g["features"].transpose(0, 2, 1), assignment)
     np.testing.assert_allclose(ours, g["output"], atol=BOUND, rtol=0)
 
 

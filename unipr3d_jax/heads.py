@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from unipr3d_jax.config import HeadConfig
-from unipr3d_jax.optimal_transport import gem, l2_normalize, transport_aggregate
+from unipr3d_jax.optimal_transport import aggregate_clusters, cluster_assignment, gem, l2_normalize
 
 
 class TwoLayerMLP(nn.Module):
@@ -94,7 +94,9 @@ class SaladHead(nn.Module):
         scores = TwoLayerMLP(c.hidden_dim, c.num_clusters, c.dropout, name="patch_score")(
             patches, deterministic)  # (B, n, m)
         dust_bin = self.param("dust_bin", nn.initializers.constant(1.0), ())
-        return transport_aggregate(features, scores, dust_bin, c.sinkhorn_iters, token_mask)
+        assignment = cluster_assignment(scores, dust_bin, c.sinkhorn_iters, token_mask)
+        self.sow("intermediates", "patch_assignment", assignment)  # (B, m, S * P), for inspecting the heads
+        return aggregate_clusters(features, assignment)
 
 
 def _per_token(frame_mask, tokens_per_frame: int):

@@ -69,11 +69,16 @@ def matching_log_probs(scores, dustbin_score, num_iters: int = 3, reg: float = 1
     return log_p - log_a[:, :1, None]  # + log(n + m)
 
 
-def transport_aggregate(features, scores, dustbin_score, num_iters: int = 3, token_mask=None):
-    """SALAD's aggregation of n tokens: features (B, n, l) summed per cluster with the transport plan of scores
-    (B, n, m), each cluster's l-vector L2-normalised, flattened feature-major (index feature * m + cluster)."""
+def cluster_assignment(scores, dustbin_score, num_iters: int = 3, token_mask=None):
+    """SALAD's soft assignment of n tokens to m clusters: the transport plan of scores (B, n, m) without its
+    dustbin row, (B, m, n); exactly 0 for masked tokens. A token's column sums to its non-dustbin mass."""
     log_p = matching_log_probs(scores.transpose(0, 2, 1), dustbin_score, num_iters, token_mask=token_mask)
-    assignment = jnp.exp(log_p[:, :-1])  # drop the dustbin row: (B, m, n); exactly 0 for masked tokens
+    return jnp.exp(log_p[:, :-1])
+
+
+def aggregate_clusters(features, assignment):
+    """Features (B, n, l) summed per cluster with an assignment (B, m, n), each cluster's l-vector L2-normalised,
+    flattened feature-major (index feature * m + cluster)."""
     aggregated = l2_normalize(jnp.einsum("bnl,bmn->blm", features.astype(jnp.float32), assignment), axis=1)
     return aggregated.reshape(aggregated.shape[0], -1)
 
