@@ -15,7 +15,7 @@ from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.data.salad_lists import nordland
 from unipr3d_jax.data.synthetic import write_vg
 from unipr3d_jax.data.vg_format import tokyo247
-from unipr3d_jax.evaluation import write_challenge_submission
+from unipr3d_jax.evaluation import compute_descriptors, jitted_apply, write_challenge_submission
 
 REPO = Path(__file__).parent.parent
 sys.path.insert(0, str(REPO))
@@ -108,6 +108,13 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
     assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
     expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5))
     assert abs(stored["R@1"] - expected[1]) < 1e-9 and abs(stored["R@5"] - expected[5]) < 1e-9
+
+    # One compilation for every pass: batches are padded to a fixed shape (8 items in batches of 3: the last has 2).
+    compute_descriptors(model, variables, places, "database", size, 3)
+    compiled = jitted_apply(model)._cache_size()
+    compute_descriptors(model, variables, places, "queries", size, 3)
+    compute_descriptors(model, variables, places, "database", size, 3)
+    assert jitted_apply(model)._cache_size() == compiled
 
 
 def test_sequence_length_sweep_expands_only_sequence_sets():

@@ -36,7 +36,11 @@ def _mkdir(folder, name):
 
 
 def test_build_append_query(setup, capsys):
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.evaluation import jitted_apply
+
     root = setup
+    compiled = jitted_apply(load_unipr3d(root / "model")[0])._cache_size()
     index = root / "index"
     common = ["--index", str(index), "--checkpoint", str(root / "model"), "--size", SIZE]
     assert main(["build", "--images", str(root / "walk1"), "--positions", str(root / "walk1.csv"), *common]) == 0
@@ -50,6 +54,8 @@ def test_build_append_query(setup, capsys):
     assert out.count("  1. ") == 2 and " m away" in out
     assert sorted(p.name for p in (root / "grids").glob("*_matches.jpg")) == ["new_000_matches.jpg",
                                                                              "new_001_matches.jpg"]
+    # Three commands over 6, 4 and 2 images, each loading the model again: at most one new compilation in all.
+    assert jitted_apply(load_unipr3d(root / "model")[0])._cache_size() - compiled <= 1
 
 
 def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir):
@@ -63,6 +69,14 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     error = capsys.readouterr().err
     assert "built with other settings" in error and "sequence_length" in error
     assert np.load(index / "descriptors.npy").shape == (4, 352)  # 6 frames, windows of 3
+    # Windows reuse each frame's DINOv2 pass; the descriptors are those of describing each window on its own.
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.search import describe, make_items
+
+    model, variables = load_unipr3d(root / "model")
+    items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)
+    naive = describe(model, variables, items, tuple(int(v) for v in SIZE.split("x")))
+    np.testing.assert_allclose(np.load(index / "descriptors.npy"), naive, atol=2e-6, rtol=0)
     other = root / "model_base_only"
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(other), "--dino-num-heads", "4",
                          "--stored-lora", "ignore"]) == 0

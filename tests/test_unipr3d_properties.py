@@ -122,3 +122,43 @@ def test_heads_stay_finite_for_extreme_tokens(scale):
     variables = head.init(jax.random.key(10), tokens)
     out, grad = jax.jit(jax.value_and_grad(lambda t: head.apply(variables, t).sum()))(tokens)
     assert np.isfinite(out) and np.isfinite(grad).all()
+
+
+def test_assignment_maps_follow_the_dustbin_and_the_frame_mask(model_and_variables):
+    from unipr3d_jax.inspection import patch_assignment_maps
+
+    model, variables = model_and_variables
+    images = np.asarray(_images(2, 3, seed=4))
+    mask = np.array([[True, True, True], [True, True, False]])
+    maps = patch_assignment_maps(model, variables, images, mask)
+    assert set(maps) == {"2d", "3d"} and maps["3d"].shape == (2, 3, H // 14, W // 14)
+    for m in maps.values():
+        assert m.min() >= 0.0 and m.max() <= 1.0 + 1e-6
+        assert np.all(m[1, 2] == 0.0) and np.all(m[~mask] == 0.0)  # padded frames get no mass
+        assert m[mask].std() > 1e-4  # patches differ
+    # The clusters' rows of the transport plan carry one unit each (the dustbin takes the rest): the maps of a
+    # sequence sum to the number of clusters, up to the few Sinkhorn iterations.
+    for m in maps.values():
+        np.testing.assert_allclose(m.sum(axis=(1, 2, 3)), HEADS.num_clusters, rtol=0.02)
+
+
+def test_sliding_windows_reuse_dino_and_match_the_naive_path(model_and_variables):
+    from unipr3d_jax.windows import _compiled, sliding_window_descriptors, window_frames
+
+    model, variables = model_and_variables
+    frames = np.asarray(_images(1, 11, seed=5)[0])
+    loaded = []
+
+    def load_frames(indices):
+        loaded.extend(indices.tolist())
+        return frames[indices]
+
+    ours = sliding_window_descriptors(model, variables, load_frames, len(frames), length=5, batch_size=4)
+    windows = window_frames(len(frames), 5)
+    assert windows[0].tolist() == [2, 0, 1, 3, 4] and len(windows) == 7
+    naive = np.concatenate([np.asarray(model.apply(variables, frames[windows[i:i + 4]])) for i in (0, 4)])
+    np.testing.assert_allclose(ours, naive, atol=2e-6, rtol=0)
+    # 7 windows of 5: 35 DINOv2 passes the naive way; here 4 to start and 4 per batch of (up to) 4 windows.
+    assert len(loaded) == 4 + 2 * 4 and set(loaded) == set(range(11))
+    encode, describe = _compiled(model)
+    assert encode._cache_size() == 1 and describe._cache_size() == 1

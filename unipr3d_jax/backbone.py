@@ -63,7 +63,9 @@ class VGGTBackbone(nn.Module):
     config: BackboneConfig
 
     @nn.compact
-    def __call__(self, images, frame_mask=None, return_layers=None, deterministic: bool = True):
+    def __call__(self, images, frame_mask=None, return_layers=None, deterministic: bool = True, dino=None):
+        """`dino`, if given, holds the DINOv2 outputs of these images ({"cls", "registers", "patches"}, each
+        (B, S, ...), from `encode_frames`), which are then used instead of running DINOv2 again."""
         c = self.config
         check_image_batch(images, c.patch_size)
         batch, frames, height, width, _ = images.shape
@@ -71,9 +73,10 @@ class VGGTBackbone(nn.Module):
         key_mask = self._global_key_mask(frame_mask, batch, frames, height, width)
         lora = c.lora if lora_is_active(self, c.lora_rank) else None
 
-        x = (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
-        dino = DinoV2(c, name="patch_embed")(x.reshape(batch * frames, height, width, 3))
-        dino = {k: v.reshape((batch, frames) + v.shape[1:]) for k, v in dino.items()}
+        if dino is None:
+            flat = normalize_images(images.reshape(batch * frames, height, width, 3))
+            dino = DinoV2(c, name="patch_embed")(flat)
+            dino = {k: v.reshape((batch, frames) + v.shape[1:]) for k, v in dino.items()}
 
         camera_token = self.param("camera_token", _TOKEN_INIT, (1, 2, 1, c.embed_dim))
         register_token = self.param("register_token", _TOKEN_INIT, (1, 2, c.num_register_tokens, c.embed_dim))
@@ -122,6 +125,20 @@ class VGGTBackbone(nn.Module):
         tokens_per_frame = c.patch_start_idx + (height // c.patch_size) * (width // c.patch_size)
         key_valid = jnp.repeat(frame_mask, tokens_per_frame, axis=1)
         return key_valid[:, None, None, :]  # (batch, heads, queries, keys) by broadcasting
+
+
+def normalize_images(images):
+    """Images in [0, 1] to DINOv2's input: ImageNet mean and std per channel."""
+    return (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
+
+
+def encode_frames(config: BackboneConfig, variables: dict, images):
+    """DINOv2 outputs {"cls": (N, C), "registers": (N, R, C), "patches": (N, P, C)} of frames (N, H, W, 3) in
+    [0, 1], with the backbone's (or a UniPR-3D model's) variables: what the backbone computes for each frame
+    before any frame sees another, so it can be computed once per frame and reused (the `dino` argument)."""
+    params = variables["params"]
+    params = params["aggregator"] if "aggregator" in params else params
+    return DinoV2(config).apply({"params": params["patch_embed"]}, normalize_images(images))
 
 
 def init_backbone(config: BackboneConfig, rng, image_hw: tuple[int, int] = (28, 28), frames: int = 2):

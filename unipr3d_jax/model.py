@@ -45,13 +45,14 @@ class UniPR3D(nn.Module):
 
     `frame_mask` (B, S), True for real frames, lets sequences of different lengths share a batch: padded frames
     are left out of global attention, pooling and transport (their pixels are replaced by zeros first).
-    `deterministic=False` enables dropout (heads, LoRA) and needs the rng "dropout".
+    `deterministic=False` enables dropout (heads, LoRA) and needs the rng "dropout". `dino`: the images'
+    DINOv2 outputs, precomputed with `encode_frames` (see `unipr3d_jax.windows`).
     """
 
     config: UniPR3DConfig
 
     @nn.compact
-    def __call__(self, images, frame_mask=None, deterministic: bool = True):
+    def __call__(self, images, frame_mask=None, deterministic: bool = True, dino=None):
         c = self.config
         if images.ndim != 5:
             raise ValueError(f"images must be (batch, frames, height, width, 3), got shape {images.shape}")
@@ -59,7 +60,7 @@ class UniPR3D(nn.Module):
         frame_mask = check_frame_mask(frame_mask, batch, frames)
         if frame_mask is not None:
             images = jnp.where(frame_mask[:, :, None, None, None], images, jnp.zeros((), images.dtype))
-        out = VGGTBackbone(c.backbone, name="aggregator")(images, frame_mask, deterministic=deterministic)
+        out = VGGTBackbone(c.backbone, name="aggregator")(images, frame_mask, deterministic=deterministic, dino=dino)
         dino_tokens = jnp.concatenate([out["dino_cls"][:, :, None], out["dino_registers"], out["dino_patches"]],
                                       axis=2)
         head = functools.partial(SaladHead, c.heads, out["patch_start_idx"])

@@ -34,10 +34,11 @@ EARTH_RADIUS = 6371000.0
 
 def model_identity(model, variables) -> str:
     """A fingerprint of the model's sizes and of its heads' weights (which every checkpoint trains): descriptors
-    of different models are not comparable."""
+    of different models are not comparable. How it computes (dtype, attention kernel, remat) is not part of it."""
     import jax
 
-    digest = hashlib.sha256(model.config.heads.__repr__().encode() + model.config.backbone.__repr__().encode())
+    sizes = model.config.backbone.replace(compute_dtype="float32", attention_implementation=None, remat="none")
+    digest = hashlib.sha256(model.config.heads.__repr__().encode() + sizes.__repr__().encode())
     for head in ("geo_salad_head", "dino_salad_head"):
         for leaf in jax.tree.leaves(variables["params"][head]):
             digest.update(np.asarray(leaf, np.float32).tobytes())
@@ -97,9 +98,10 @@ def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
 
 
 def describe(model, variables, items: list[list[str]], size_hw, batch_size: int = 8) -> np.ndarray:
-    import jax
+    """Descriptors of the items, in batches padded to `batch_size` so that one compilation serves them all."""
+    from unipr3d_jax.evaluation import jitted_apply
 
-    apply = jax.jit(model.apply)
+    apply = jitted_apply(model)
     out = []
     for start in range(0, len(items), batch_size):
         batch = items[start:start + batch_size]
@@ -107,6 +109,21 @@ def describe(model, variables, items: list[list[str]], size_hw, batch_size: int 
         padded = np.concatenate([images, np.zeros((batch_size - len(batch),) + images.shape[1:], np.float32)])
         out.append(np.asarray(apply(variables, padded))[:len(batch)])
     return np.concatenate(out)
+
+
+def describe_frames(model, variables, frames: list[Path], items: list[list[str]], length: int, size_hw,
+                    batch_size: int) -> np.ndarray:
+    """Descriptors of the items `make_items(frames, length)` made: single frames directly, sliding windows with
+    each frame encoded by DINOv2 once (unipr3d_jax.windows)."""
+    if length == 1:
+        return describe(model, variables, items, size_hw, batch_size)
+    from unipr3d_jax.windows import sliding_window_descriptors
+
+    def load_frames(indices):
+        return np.stack([load_image(frames[i], size_hw) for i in indices])
+
+    return sliding_window_descriptors(model, variables, load_frames, len(frames), length,
+                                      max(batch_size, length - 1))
 
 
 def _item_position(item, positions):
@@ -133,7 +150,7 @@ def build(args) -> int:
     frames = list_frames(Path(args.images), index / "frames", args.video_stride)
     positions = read_positions(Path(args.positions)) if args.positions else {}
     items = make_items(frames, args.sequence_length)
-    descriptors = describe(model, variables, items, tuple(args.size), args.batch)
+    descriptors = describe_frames(model, variables, frames, items, args.sequence_length, tuple(args.size), args.batch)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
         descriptors = np.concatenate([np.load(index / DESCRIPTORS_FILE), descriptors])
@@ -164,7 +181,8 @@ def query(args) -> int:
         return 1
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
-    descriptors = describe(model, variables, items, tuple(identity["size"]), args.batch)
+    descriptors = describe_frames(model, variables, frames, items, identity["sequence_length"],
+                                  tuple(identity["size"]), args.batch)
     database = np.load(index / DESCRIPTORS_FILE, mmap_mode="r")
     k = min(args.top_k, len(database))
     distances, neighbours = search(descriptors, database, k)
