@@ -44,7 +44,8 @@ def run(config) -> dict:
                              "--config.descriptors")
         from unipr3d_jax import load_unipr3d
 
-        model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora)
+        model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
+                                        compute_dtype=config.compute_dtype or None)
     results = {}
     for result_name, name, length in runs:
         start = time.perf_counter()

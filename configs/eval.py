@@ -10,6 +10,7 @@ def get_config(datasets: str = "msls_val"):
     config = config_dict.ConfigDict()
     config.datasets = datasets
     config.checkpoint = ""  # converted directory, or a reference .ckpt / .pt / .safetensors
+    config.compute_dtype = ""  # "" : bfloat16 on GPUs and TPUs, float32 on CPU; or "float32" / "bfloat16"
     config.stored_lora = "apply"  # what the reference evaluation computes (see README, the stored-LoRA trap)
     config.data_root = ""  # parent of the dataset folders (msls/, pittsburgh/, nordland/, ...)
     config.workdir = "runs/eval"

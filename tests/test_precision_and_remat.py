@@ -56,3 +56,15 @@ def test_remat_gives_the_same_gradients(setup, stored_gradients, policy):
     for a, b in zip(jax.tree.leaves(stored_gradients), jax.tree.leaves(recomputed)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
     assert max(float(jnp.abs(a).max()) for a in jax.tree.leaves(stored_gradients)) > 0
+
+
+def test_loaded_models_compute_in_bfloat16_on_accelerators_only(tmp_path, fixtures_dir, monkeypatch):
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.convert import main as convert_main
+
+    target = tmp_path / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(target), "--dino-num-heads", "4"]) == 0
+    assert load_unipr3d(target)[0].config.backbone.compute_dtype == "float32"  # CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert load_unipr3d(target)[0].config.backbone.compute_dtype == "bfloat16"
+    assert load_unipr3d(target, compute_dtype="float32")[0].config.backbone.compute_dtype == "float32"

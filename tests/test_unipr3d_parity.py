@@ -130,3 +130,26 @@ def test_each_head_on_the_reference_tokens(io, loaded, case, head):
     module = SaladHead(model.config.heads, patch_start_idx=5, use_first_token=head == "dino")
     ours = module.apply({"params": variables["params"][f"{head}_salad_head"]}, tokens)
     np.testing.assert_allclose(ours, io[f"{case}.{head}_descriptor"], atol=BOUND, rtol=0)
+
+
+def _cosine(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+
+
+def test_bfloat16_descriptors_on_fixture_inputs_and_street_images(io, fixtures_dir):
+    """bfloat16 compute (float32 parameters), the default on accelerators, against float32: cosine >= 0.999."""
+    from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
+
+    model, variables = load_unipr3d(fixtures_dir / "unipr3d_tiny.safetensors", dino_num_heads=4,
+                                    compute_dtype="bfloat16")
+    assert model.config.backbone.compute_dtype == "bfloat16"
+    low = jax.jit(model.apply)
+    street = Street.random(200.0, 2)
+    streets = np.stack([[render(street, x + 3 * i, CONDITIONS[c], (70, 98)) for i in range(3)]
+                        for x, c in ((20.0, "day"), (90.0, "night"))]).astype(np.float32) / 255.0
+    reference, _ = load_unipr3d(fixtures_dir / "unipr3d_tiny.safetensors", dino_num_heads=4, compute_dtype="float32")
+    for name, x in (("multi", images(io, "multi")), ("streets", streets)):
+        ours, exact = low(variables, x), jax.jit(reference.apply)(variables, x)
+        assert _cosine(ours, exact).min() >= 0.999, name
+        assert np.abs(np.asarray(ours) - np.asarray(exact)).max() > 1e-5, name  # it did compute in bfloat16

@@ -34,7 +34,8 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
 
     `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a directory written by
     `python -m unipr3d_jax.convert`. `overrides` are BackboneConfig fields: for a directory only runtime fields
-    such as attention_implementation; for a checkpoint also num_heads / dino_num_heads.
+    such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
+    `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says.
     """
     config, variables = _load(Path(src), BackboneConfig, overrides)
     return VGGTBackbone(config), variables
@@ -66,16 +67,31 @@ def load_unipr3d(src: str | os.PathLike, stored_lora: str = "apply", lora_alpha:
                                                            lora_alpha=lora_alpha))
     has_lora = LORA_COLLECTION in variables
     print(f"load_unipr3d({src}): LoRA " + (lora_description(stored_lora) if has_lora or stored_lora == "ignore"
-                                            else "none in this checkpoint"))
+                                            else "none in this checkpoint")
+          + f"; computes in {config.backbone.compute_dtype}")
     return UniPR3D(config), variables
 
 
+def inference_compute_dtype() -> str:
+    """The default compute dtype of loaded models: bfloat16 (with float32 parameters) on GPUs and TPUs, float32 on
+    CPU, where bfloat16 matmuls are no faster and the parity tests run."""
+    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+
+
+def _with_compute_dtype(config, dtype: str):
+    if isinstance(config, UniPR3DConfig):
+        return UniPR3DConfig(config.backbone.replace(compute_dtype=dtype), config.heads)
+    return config.replace(compute_dtype=dtype)
+
+
 def _load(src: Path, kind: type, overrides: dict):
+    dtype = overrides.pop("compute_dtype", None) or inference_compute_dtype()
     if src.is_dir():
         config, variables = _load_converted(src, overrides)
     else:
         with open_checkpoint(src) as source:
             config, variables, _ = convert_source(source, **overrides)
+    config = _with_compute_dtype(config, dtype)
     if not isinstance(config, kind):
         found, loader = ("a UniPR-3D model", "load_unipr3d") if isinstance(config, UniPR3DConfig) else (
             "a VGGT backbone", "load_backbone")
