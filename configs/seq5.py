@@ -5,7 +5,8 @@
 
 Variants (after a colon, comma-separated): two_stage (heads first, then heads + LoRA), cached_mining (hard
 negatives from a cached pool instead of random ones), bf16 (bfloat16 compute, float32 parameters), remat
-(recompute each aggregator block in the backward pass), tiny (a small model on small images, for CPU checks).
+(recompute each aggregator block in the backward pass), scan (the 24 layer pairs as one scanned
+block: one compiled pair instead of 24), tiny (a small model on small images, for CPU checks).
 
 The reference's LoRA adapters stop learning after the first epoch: Lightning restores train mode after each
 validation without calling loralib's train(), so the merged update is never un-merged and lora_A/lora_B get no
@@ -28,6 +29,10 @@ def _bf16(c):
     c.model.compute_dtype = "bfloat16"
 
 
+def _scan(c):
+    c.model.scan_layers = True
+
+
 def _remat(c):
     c.model.remat = "full"
 
@@ -43,7 +48,7 @@ def _tiny(c):
     c.validation.sequence_length = 3
 
 
-VARIANTS = {"two_stage": _two_stage, "cached_mining": _cached_mining, "bf16": _bf16, "remat": _remat,
+VARIANTS = {"two_stage": _two_stage, "cached_mining": _cached_mining, "bf16": _bf16, "remat": _remat, "scan": _scan,
             "tiny": _tiny}
 
 

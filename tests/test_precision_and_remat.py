@@ -68,3 +68,49 @@ def test_loaded_models_compute_in_bfloat16_on_accelerators_only(tmp_path, fixtur
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert load_unipr3d(target)[0].config.backbone.compute_dtype == "bfloat16"
     assert load_unipr3d(target, compute_dtype="float32")[0].config.backbone.compute_dtype == "float32"
+
+
+@pytest.fixture(scope="module")
+def three_pairs():
+    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=3, dino_depth=1,
+                                  lora_rank=4), HEADS)
+    _, variables = init_unipr3d(config, jax.random.key(3))
+    variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(4), a.shape) * 0.1,
+                                     variables["lora"])
+    images = jax.random.uniform(jax.random.key(5), (2, 2, 28, 42, 3))
+    return config, variables, images
+
+
+def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
+    from unipr3d_jax.backbone import VGGTBackbone
+    from unipr3d_jax.layer_stacking import stack_layers, unstack_layers
+
+    config, variables, images = three_pairs
+    stacked = stack_layers(variables, 3)
+    assert stacked["params"]["aggregator"]["layer_pairs"]["global_block"]["attn"]["qkv"]["kernel"].shape[0] == 3
+    assert "frame_blocks_0" not in stacked["lora"]["aggregator"]
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool((a == b).all()), unstack_layers(stacked), variables))
+    # The scanned model initialises to the stacked layout.
+    scanned = _variant(config, scan_layers=True)
+    shapes = jax.eval_shape(scanned.init, jax.random.key(0), images)
+    assert jax.tree.structure(shapes) == jax.tree.structure(stacked)
+    np.testing.assert_allclose(jax.jit(scanned.apply)(stacked, images), jax.jit(_variant(config).apply)(
+        variables, images), atol=1e-6, rtol=0)
+    # Every layer's output, and a subset, from the backbone alone.
+    backbone = {k: v["aggregator"] for k, v in variables.items()}
+    for layers in ("all", [0, 2]):
+        ours = VGGTBackbone(config.backbone.replace(scan_layers=True)).apply(stack_layers(backbone, 3), images,
+                                                                              return_layers=layers)["layers"]
+        reference = VGGTBackbone(config.backbone).apply(backbone, images, return_layers=layers)["layers"]
+        np.testing.assert_allclose(ours, reference, atol=1e-6, rtol=0)
+
+
+def test_scanned_and_rematerialised_gradients_equal_the_unrolled_ones(three_pairs):
+    from unipr3d_jax.layer_stacking import stack_layers
+
+    config, variables, images = three_pairs
+    reference = _lora_gradients(config, variables, images)
+    ours = _lora_gradients(config, stack_layers(variables, 3), images, scan_layers=True, remat="full")
+    flat = stack_layers({"lora": {"aggregator": reference["aggregator"]}}, 3)["lora"]
+    for a, b in zip(jax.tree.leaves(flat), jax.tree.leaves(ours)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)

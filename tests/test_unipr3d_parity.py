@@ -153,3 +153,12 @@ def test_bfloat16_descriptors_on_fixture_inputs_and_street_images(io, fixtures_d
         ours, exact = low(variables, x), jax.jit(reference.apply)(variables, x)
         assert _cosine(ours, exact).min() >= 0.999, name
         assert np.abs(np.asarray(ours) - np.asarray(exact)).max() > 1e-5, name  # it did compute in bfloat16
+
+
+def test_scanned_layout_keeps_parity(io, fixtures_dir):
+    model, variables = load_unipr3d(fixtures_dir / "unipr3d_tiny.safetensors", dino_num_heads=4, scan_layers=True)
+    assert "layer_pairs" in variables["params"]["aggregator"] and "layer_pairs" in variables["lora"]["aggregator"]
+    ours = jax.jit(model.apply)(variables, images(io, "multi"))
+    np.testing.assert_allclose(ours, io["multi.descriptor"], atol=BOUND, rtol=0)
+    merged = jax.jit(model.apply)(merge_lora(model, variables), images(io, "multi"))
+    np.testing.assert_allclose(merged, io["merged.multi.descriptor"], atol=BOUND, rtol=0)

@@ -13,7 +13,7 @@ from unipr3d_jax.config import BackboneConfig
 from unipr3d_jax.dinov2 import DinoV2
 from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch
 from unipr3d_jax.layers import Block
-from unipr3d_jax.lora import lora_is_active
+from unipr3d_jax.lora import LORA_COLLECTION, lora_is_active
 
 AGGREGATOR_NORM_EPS = 1e-5  # PyTorch's LayerNorm default, used by every aggregator block
 AGGREGATOR_LAYER_SCALE_INIT = 0.01
@@ -83,37 +83,41 @@ class VGGTBackbone(nn.Module):
         tokens = jnp.concatenate([expand_special_tokens(camera_token, batch, frames),
                                   expand_special_tokens(register_token, batch, frames),
                                   dino["patches"]], axis=2)
-        tokens_per_frame = tokens.shape[2]
         positions = patch_positions(height // c.patch_size, width // c.patch_size, c.patch_start_idx)
         sequence_positions = jnp.tile(positions, (frames, 1))  # global attention reuses per-frame positions
 
-        outputs = {}
-        for i in range(max(layers_to_return) + 1):
-            frame_out = self._block(f"frame_blocks_{i}", lora)(
-                tokens.reshape(batch * frames, tokens_per_frame, c.embed_dim), positions, None, deterministic)
-            frame_out = frame_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
-            global_out = self._block(f"global_blocks_{i}", lora)(
-                frame_out.reshape(batch, frames * tokens_per_frame, c.embed_dim), sequence_positions, key_mask,
-                deterministic)
-            tokens = global_out.reshape(batch, frames, tokens_per_frame, c.embed_dim)
-            if i in layers_to_return:
-                outputs[i] = jnp.concatenate([frame_out, tokens], axis=-1)
+        if c.scan_layers:
+            layers = self._scanned_layers(tokens, positions, sequence_positions, key_mask, lora, deterministic,
+                                          layers_to_return)
+        else:
+            outputs = {}
+            for i in range(max(layers_to_return) + 1):
+                blocks = (make_block(c, f"frame_blocks_{i}", lora), make_block(c, f"global_blocks_{i}", lora))
+                tokens, frame_out = run_pair(*blocks, tokens, positions, sequence_positions, key_mask, deterministic)
+                if i in layers_to_return:
+                    outputs[i] = jnp.concatenate([frame_out, tokens], axis=-1)
+            layers = jnp.stack([outputs[i] for i in layers_to_return])
 
         return {
             "dino_cls": dino["cls"],
             "dino_registers": dino["registers"],
             "dino_patches": dino["patches"],
-            "layers": jnp.stack([outputs[i] for i in layers_to_return]),
+            "layers": layers,
             "patch_start_idx": c.patch_start_idx,
         }
 
-    def _block(self, name: str, lora) -> Block:
+    def _scanned_layers(self, tokens, positions, sequence_positions, key_mask, lora, deterministic, layers_to_return):
+        """All `depth` pairs under one nn.scan; every layer's output is kept only when more than the last is asked
+        for (the scan runs all layers either way)."""
         c = self.config
-        block = Block if c.remat == "none" else nn.remat(Block, policy=_REMAT_POLICIES[c.remat],
-                                                         static_argnums=(4,))  # (self, x, positions, mask, det.)
-        return block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
-                     layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
-                     lora=lora, dtype=c.compute_dtype, name=name)
+        keep_all = layers_to_return != (c.depth - 1,)
+        scanned = nn.scan(LayerPair, variable_axes={"params": 0, LORA_COLLECTION: 0},
+                          split_rngs={"params": True, "dropout": True}, in_axes=nn.broadcast, length=c.depth)
+        (tokens, frame_out), per_layer = scanned(c, lora, deterministic, keep_all, name="layer_pairs")(
+            (tokens, tokens), (positions, sequence_positions, key_mask))
+        if keep_all:
+            return per_layer[jnp.asarray(layers_to_return)]
+        return jnp.concatenate([frame_out, tokens], axis=-1)[None]
 
     def _global_key_mask(self, frame_mask, batch, frames, height, width):
         if frame_mask is None:
@@ -125,6 +129,44 @@ class VGGTBackbone(nn.Module):
         tokens_per_frame = c.patch_start_idx + (height // c.patch_size) * (width // c.patch_size)
         key_valid = jnp.repeat(frame_mask, tokens_per_frame, axis=1)
         return key_valid[:, None, None, :]  # (batch, heads, queries, keys) by broadcasting
+
+
+def make_block(config: BackboneConfig, name: str, lora) -> Block:
+    """One aggregator block (rematerialised as config.remat says), created in the calling module's scope."""
+    c = config
+    block = Block if c.remat == "none" else nn.remat(Block, policy=_REMAT_POLICIES[c.remat],
+                                                     static_argnums=(4,))  # (self, x, positions, mask, det.)
+    return block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
+                 layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
+                 lora=lora, dtype=c.compute_dtype, name=name)
+
+
+def run_pair(frame_block, global_block, tokens, positions, sequence_positions, key_mask, deterministic):
+    """(global block output, frame block output), each (B, S, T, C): attention within each frame, then across
+    the frames of each sequence."""
+    batch, frames, tokens_per_frame, width = tokens.shape
+    frame_out = frame_block(tokens.reshape(batch * frames, tokens_per_frame, width), positions, None, deterministic)
+    frame_out = frame_out.reshape(batch, frames, tokens_per_frame, width)
+    global_out = global_block(frame_out.reshape(batch, frames * tokens_per_frame, width), sequence_positions,
+                              key_mask, deterministic)
+    return global_out.reshape(batch, frames, tokens_per_frame, width), frame_out
+
+
+class LayerPair(nn.Module):
+    """One frame block and one global block, as the body of the scanned aggregator (carry: (tokens, frame out))."""
+
+    config: BackboneConfig
+    lora: object
+    deterministic: bool
+    keep_output: bool
+
+    @nn.compact
+    def __call__(self, carry, broadcast):
+        positions, sequence_positions, key_mask = broadcast
+        blocks = (make_block(self.config, "frame_block", self.lora), make_block(self.config, "global_block", self.lora))
+        tokens, frame_out = run_pair(*blocks, carry[0], positions, sequence_positions, key_mask, self.deterministic)
+        output = jnp.concatenate([frame_out, tokens], axis=-1) if self.keep_output else None
+        return (tokens, frame_out), output
 
 
 def normalize_images(images):

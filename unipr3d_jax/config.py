@@ -59,6 +59,9 @@ class BackboneConfig:
     # Matmul and attention inputs; the residual stream, norms, softmax and heads stay float32 (autocast-style).
     compute_dtype: str = "float32"
     remat: str = "none"  # "full" recomputes each aggregator block; "dots" keeps its matmul outputs
+    # The `depth` frame/global block pairs as one scanned block (one compiled layer pair instead of `depth`): its
+    # parameters are stacked along a leading layer axis under "layer_pairs" (unipr3d_jax.layer_stacking).
+    scan_layers: bool = False
 
     def __post_init__(self):
         for name in ("embed_dim", "depth", "num_heads", "dino_depth", "dino_num_heads", "patch_size",

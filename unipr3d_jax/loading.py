@@ -22,6 +22,7 @@ from unipr3d_jax.convert import (
     lora_description,
     target_shapes,
 )
+from unipr3d_jax.layer_stacking import stack_layers, unstack_layers
 from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
 
@@ -35,7 +36,8 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
     `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a directory written by
     `python -m unipr3d_jax.convert`. `overrides` are BackboneConfig fields: for a directory only runtime fields
     such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
-    `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says.
+    `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says;
+    `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored.
     """
     config, variables = _load(Path(src), BackboneConfig, overrides)
     return VGGTBackbone(config), variables
@@ -78,20 +80,26 @@ def inference_compute_dtype() -> str:
     return "float32" if jax.default_backend() == "cpu" else "bfloat16"
 
 
-def _with_compute_dtype(config, dtype: str):
+def _with_backbone(config, **changes):
     if isinstance(config, UniPR3DConfig):
-        return UniPR3DConfig(config.backbone.replace(compute_dtype=dtype), config.heads)
-    return config.replace(compute_dtype=dtype)
+        return UniPR3DConfig(config.backbone.replace(**changes), config.heads)
+    return config.replace(**changes)
 
 
 def _load(src: Path, kind: type, overrides: dict):
+    """(config, variables); compute_dtype and scan_layers (the parameter layout) are applied after reading, so a
+    model stored in either layout loads in either."""
     dtype = overrides.pop("compute_dtype", None) or inference_compute_dtype()
+    scan = overrides.pop("scan_layers", None)
     if src.is_dir():
         config, variables = _load_converted(src, overrides)
     else:
         with open_checkpoint(src) as source:
             config, variables, _ = convert_source(source, **overrides)
-    config = _with_compute_dtype(config, dtype)
+    backbone = config.backbone if isinstance(config, UniPR3DConfig) else config
+    if scan is not None and scan != backbone.scan_layers:
+        variables = stack_layers(variables, backbone.depth) if scan else unstack_layers(variables)
+    config = _with_backbone(config, compute_dtype=dtype, scan_layers=backbone.scan_layers if scan is None else scan)
     if not isinstance(config, kind):
         found, loader = ("a UniPR-3D model", "load_unipr3d") if isinstance(config, UniPR3DConfig) else (
             "a VGGT backbone", "load_backbone")

@@ -34,10 +34,12 @@ EARTH_RADIUS = 6371000.0
 
 def model_identity(model, variables) -> str:
     """A fingerprint of the model's sizes and of its heads' weights (which every checkpoint trains): descriptors
-    of different models are not comparable. How it computes (dtype, attention kernel, remat) is not part of it."""
+    of different models are not comparable. How it computes (dtype, attention kernel, remat, parameter layout) is
+    not part of it."""
     import jax
 
-    sizes = model.config.backbone.replace(compute_dtype="float32", attention_implementation=None, remat="none")
+    sizes = model.config.backbone.replace(compute_dtype="float32", attention_implementation=None, remat="none",
+                                          scan_layers=False)
     digest = hashlib.sha256(model.config.heads.__repr__().encode() + sizes.__repr__().encode())
     for head in ("geo_salad_head", "dino_salad_head"):
         for leaf in jax.tree.leaves(variables["params"][head]):

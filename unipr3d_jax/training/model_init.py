@@ -16,7 +16,7 @@ def model_config(config, backbone: BackboneConfig | None = None) -> UniPR3DConfi
     m = config.model
     base = backbone if backbone is not None else preset(m.size, **m.backbone.to_dict())
     base = base.replace(lora_rank=m.lora_rank, lora_alpha=m.lora_alpha, lora_dropout=m.lora_dropout,
-                        compute_dtype=m.compute_dtype, remat=m.remat,
+                        compute_dtype=m.compute_dtype, remat=m.remat, scan_layers=m.scan_layers,
                         attention_implementation=m.attention_implementation or None)
     return UniPR3DConfig(base, HeadConfig.from_dict(m.heads.to_dict(), "config.model.heads"))
 
@@ -44,7 +44,7 @@ def initial_model(config, rng) -> tuple[UniPR3DConfig, dict]:
     backbone_variables = None
     backbone = None
     if init.backbone:
-        backbone_model, backbone_variables = load_backbone(init.backbone)
+        backbone_model, backbone_variables = load_backbone(init.backbone, scan_layers=config.model.scan_layers)
         backbone = backbone_model.config
     mc = model_config(config, backbone)
     _, variables = init_unipr3d(mc, rng)

@@ -38,7 +38,8 @@ def base_config() -> ConfigDict:
         backbone=ConfigDict(),  # BackboneConfig field overrides of the preset (random init only)
         lora_rank=8, lora_alpha=16.0, lora_dropout=0.1,
         heads=ConfigDict(dataclasses.asdict(HeadConfig())),
-        compute_dtype="float32", remat="none", attention_implementation=""))
+        compute_dtype="float32", remat="none", attention_implementation="",
+        scan_layers=False))  # the layer pairs as one scanned block (stacked parameters; faster compiles)
     c.init = ConfigDict(dict(
         backbone="",  # converted VGGT directory or VGGT checkpoint: the aggregator (DINOv2 included)
         heads="",  # a UniPR-3D model (converted, released or exported by a run) whose heads start the training
