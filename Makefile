@@ -12,10 +12,10 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(PY) -m unipr3d_jax.demo --checkpoint tests/fixtures/vggt_tiny.safetensors --workdir runs/demo
+	$(PY) -m unipr3d_jax.demo --workdir runs/demo
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --size tiny --resolution 70x98 --frames 3 --batch 2 --repeats 10

@@ -1,19 +1,25 @@
-"""The image-file entry points: `python -m unipr3d_jax.demo` and `python -m unipr3d_jax.extract`."""
+"""The image-file entry point `python -m unipr3d_jax.extract`."""
 
 import numpy as np
 
 from unipr3d_jax import load_backbone
-from unipr3d_jax.demo import main as demo_main
-from unipr3d_jax.extract import main as extract_main
 from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
+from unipr3d_jax.extract import main as extract_main
 
 
-def test_demo_features_equal_a_direct_forward(tmp_path, fixtures_dir):
+def test_sequence_features_equal_a_direct_forward(tmp_path, fixtures_dir):
+    import cv2
+
     checkpoint = fixtures_dir / "vggt_tiny.safetensors"
-    assert demo_main(["--checkpoint", str(checkpoint), "--workdir", str(tmp_path), "--frames", "3",
-                      "--size", "28x42"]) == 0
+    street = Street.random(100.0, 5)
+    paths = [tmp_path / f"street_{i:02d}.png" for i in range(3)]
+    for i, path in enumerate(paths):
+        cv2.imwrite(str(path), render(street, 20.0 + 3 * i, CONDITIONS["day"], (28, 42))[..., ::-1])
+    assert extract_main([*map(str, paths), "--checkpoint", str(checkpoint), "--size", "28x42", "--layers", "all",
+                         "--out", str(tmp_path / "features.npz")]) == 0
     saved = np.load(tmp_path / "features.npz")
-    frames = np.stack([load_image(tmp_path / f"street_{i:02d}.png", (28, 42)) for i in range(3)])
+    frames = np.stack([load_image(p, (28, 42)) for p in paths])
     assert frames.min() >= 0 and frames.max() <= 1 and frames.std() > 0.1
     model, variables = load_backbone(checkpoint)
     direct = model.apply(variables, frames[None], return_layers="all")

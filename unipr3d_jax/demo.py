@@ -1,64 +1,118 @@
-"""The quick-start job: convert a VGGT checkpoint, render a short street sequence, extract backbone features.
+"""The whole system on a fresh machine: generate a street world in the MSLS format, evaluate an untrained UniPR-3D,
+train it on sequences of 5 (configs/demo.py), evaluate it again, and print both tables.
 
-The training and evaluation demo replaces this once those parts exist; for now it exercises the converter, image
-loading and the backbone end to end on CPU in seconds.
+    python -m unipr3d_jax.demo [--config configs/demo.py] [--workdir runs/demo]
+
+Evaluation uses the MSLS val protocol on the held-out cities (cph, sf): day database, queries from a traversal
+under other conditions (night, autumn, rain, winter, dusk), positives within 25 m. A second call reuses the world
+and resumes (or reuses) the training run.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
+import os
+import shutil
 import sys
+import time
 from pathlib import Path
 
-import numpy as np
+import jax
 
-from unipr3d_jax.convert import main as convert_main
-from unipr3d_jax.extract import main as extract_main
+from unipr3d_jax.data import msls, synthetic
+from unipr3d_jax.evaluation import compute_descriptors, evaluate, load_dataset
+
+CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
+TABLE_KS = (1, 5, 10)
 
 
-def street_frames(count: int, height: int, width: int, seed: int = 0) -> np.ndarray:
-    """A camera moving along a street of coloured facades: uint8 RGB frames (count, height, width, 3)."""
-    rng = np.random.default_rng(seed)
-    facade_width = 40
-    colours = rng.integers(40, 230, size=(64, 3))
-    rows = np.arange(height)[:, None]
-    horizon = height // 2
-    frames = []
-    for step in range(count):
-        cols = np.arange(width)[None, :] + step * 12  # the camera moves 12 pixels a frame
-        facade = colours[(cols // facade_width) % len(colours)]
-        windows = ((cols % facade_width) // 10 % 2 == 1) & (rows % 24 < 12) & (rows < horizon)
-        image = np.where((rows < horizon)[..., None], facade, 90)  # facades above, grey road below
-        image = np.where(windows[..., None], 30, image)
-        image = np.where((rows < height // 6)[..., None], np.array([135, 180, 235]), image)  # sky
-        frames.append(np.broadcast_to(image, (height, width, 3)).astype(np.uint8))
-    return np.stack(frames)
+def load_config(path: Path):
+    spec = importlib.util.spec_from_file_location("demo_config", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()
+
+
+def ensure_world(root: Path, train_cities, train_frames: int, val_frames: int, render_hw, workers: int) -> None:
+    """The MSLS-format world under root (train_val/<city>), generated once: short traversals of many training
+    cities, long ones of the validation cities (their streets drawn from other seeds)."""
+    if (root / "train_val").is_dir():
+        return
+    print(f"generating the street world in {root}: {len(train_cities)} training cities of {train_frames} frames, "
+          f"{len(msls.VAL_CITIES)} validation cities of {val_frames} frames per traversal")
+    staging = root.with_name(root.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    synthetic.write_msls(staging, cities=train_cities, frames=train_frames, sequence_length=max(5, train_frames // 2),
+                         size_hw=render_hw, seed=0, workers=workers)
+    synthetic.write_msls(staging, cities=msls.VAL_CITIES, frames=val_frames, sequence_length=30, size_hw=render_hw,
+                         seed=1000, workers=workers)
+    staging.rename(root)
+
+
+def recalls(model, variables, data_root: Path, size_hw, batch_size: int) -> dict:
+    """Single-frame and 5-frame Recall@k on the MSLS val cities of the world."""
+    table = {}
+    for name, length in (("single frame", 1), ("sequence of 5", 5)):
+        places = load_dataset("msls_val_seq", data_root, length)
+        database = compute_descriptors(model, variables, places, "database", size_hw, batch_size)
+        queries = compute_descriptors(model, variables, places, "queries", size_hw, batch_size)
+        table[name] = evaluate(places, database, queries, TABLE_KS)["metrics"]
+    return table
+
+
+def format_tables(before: dict, after: dict) -> str:
+    lines = ["| evaluation | model | " + " | ".join(f"R@{k}" for k in TABLE_KS) + " | queries | database |",
+             "|---|---|" + "---|" * (len(TABLE_KS) + 2)]
+    for name in before:
+        for label, table in (("untrained", before), ("trained", after)):
+            m = table[name]
+            lines.append(f"| {name} | {label} | " + " | ".join(f"{m[f'R@{k}']:.1f}" for k in TABLE_KS)
+                         + f" | {m['num_queries']} | {m['num_database']} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.demo", description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="upstream VGGT checkpoint (.safetensors or .pt)")
+    parser.add_argument("--config", type=Path, default=CONFIG, help="training config (default: configs/demo.py)")
     parser.add_argument("--workdir", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--frames", type=int, default=5)
-    parser.add_argument("--size", default="392x518")
+    parser.add_argument("--train-frames", type=int, default=40, help="frames per traversal of a training city")
+    parser.add_argument("--val-frames", type=int, default=120, help="frames per traversal of a validation city")
+    parser.add_argument("--render-size", default="112x140", help="HxW of the generated images")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="rendering processes")
     args = parser.parse_args(argv)
-    import cv2
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.training.loop import train
+    from unipr3d_jax.training.model_init import initial_model
+    from unipr3d_jax.model import UniPR3D
 
-    args.workdir.mkdir(parents=True, exist_ok=True)
-    converted = args.workdir / "backbone"
-    if not converted.exists():
-        print(f"[1/3] converting {args.checkpoint} -> {converted}")
-        if convert_main([args.checkpoint, str(converted)]):
-            return 1
-    height, width = (int(v) for v in args.size.split("x"))
-    paths = []
-    for i, frame in enumerate(street_frames(args.frames, height, width)):
-        paths.append(args.workdir / f"street_{i:02d}.png")
-        cv2.imwrite(str(paths[-1]), frame[..., ::-1])
-    print(f"[2/3] rendered {len(paths)} street frames of {height}x{width} in {args.workdir}")
-    print("[3/3] extracting backbone features for the sequence")
-    return extract_main([*map(str, paths), "--checkpoint", str(converted), "--size", args.size, "--layers", "all",
-                         "--out", str(args.workdir / "features.npz")])
+    start = time.perf_counter()
+    world = args.workdir / "world"
+    config = load_config(args.config)
+    config.workdir = str(args.workdir / "train")
+    config.data.root = str(world / "msls")
+    render_hw = tuple(int(v) for v in args.render_size.split("x"))
+    ensure_world(world / "msls", tuple(config.data.cities), args.train_frames, args.val_frames, render_hw,
+                 args.workers)
+    size_hw, batch = tuple(config.data.image_size), config.validation.batch_size
+
+    print("[1/3] evaluating the untrained model")
+    mc, variables = initial_model(config, jax.random.PRNGKey(config.seed + 1))  # what training starts from
+    before = recalls(UniPR3D(mc), variables, world, size_hw, batch)
+    print("[2/3] training")
+    exported = Path(config.workdir) / "model"
+    if not exported.is_dir():
+        train(config)
+    print("[3/3] evaluating the trained model")
+    model, variables = load_unipr3d(exported)
+    after = recalls(model, variables, world, size_hw, batch)
+
+    tables = format_tables(before, after)
+    print(tables)
+    (args.workdir / "results.json").write_text(json.dumps({"before": before, "after": after}, indent=2) + "\n")
+    print(f"done in {time.perf_counter() - start:.0f} s; results in {args.workdir / 'results.json'}")
+    return 0
 
 
 if __name__ == "__main__":
