@@ -14,9 +14,10 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report, time_compiled
+from common import cost_and_memory, report, time_compiled
 
 from unipr3d_jax import init_backbone, preset
+from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.config import PRESETS
 
 
@@ -27,27 +28,54 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--attention", choices=["default", "xla", "cudnn"], default="default")
+    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
+    parser.add_argument("--scan", action="store_true", help="the layer pairs as one scanned block")
+    parser.add_argument("--compile-only", action="store_true",
+                        help="only compile, from abstract shapes (no weights are allocated): compile time and memory")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--name", help="JSON name under benchmarks/results (default from the settings)")
     args = parser.parse_args()
     height, width = (int(v) for v in args.resolution.split("x"))
     implementation = None if args.attention == "default" else args.attention
-    config = preset(args.size, attention_implementation=implementation)
+    config = preset(args.size, attention_implementation=implementation, compute_dtype=args.dtype,
+                    scan_layers=args.scan)
+    shape = (args.batch, args.frames, height, width, 3)
+    if args.compile_only:
+        compile_only(config, shape, args)
+        return
     model, variables = init_backbone(config, jax.random.key(0))
-    images = jax.random.uniform(jax.random.key(1), (args.batch, args.frames, height, width, 3), jnp.float32)
+    images = jax.random.uniform(jax.random.key(1), shape, jnp.float32)
     compiled, compile_s, times = time_compiled(lambda v, x: model.apply(v, x)["layers"], (variables, images),
                                                args.repeats)
     latency = statistics.median(times)
-    flops = (compiled.cost_analysis() or {}).get("flops") if hasattr(compiled, "cost_analysis") else None
     row = {
         "size": args.size, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,
-        "resolution": args.resolution, "frames": args.frames, "batch": args.batch, "dtype": "float32",
-        "attention": args.attention, "compile_s": compile_s, "latency_ms": latency * 1e3,
+        "resolution": args.resolution, "frames": args.frames, "batch": args.batch, "dtype": args.dtype,
+        "attention": args.attention, "scan": args.scan, "compile_s": compile_s, "latency_ms": latency * 1e3,
         "min_ms": min(times) * 1e3, "frames_per_s": args.batch * args.frames / latency,
-        "gflop": flops / 1e9 if flops else None,
+        **cost_and_memory(compiled, latency, args.dtype),
     }
-    name = args.name or f"backbone_{args.size}_{args.resolution}_s{args.frames}_b{args.batch}_{args.attention}"
+    settings = f"{args.size}_{args.resolution}_s{args.frames}_b{args.batch}_{args.attention}_{args.dtype}"
+    name = args.name or f"backbone_{settings}" + ("_scan" if args.scan else "")
     report(name, [row], list(row))
+
+
+def compile_only(config, shape, args) -> None:
+    import time
+
+    model = VGGTBackbone(config)
+    images = jax.ShapeDtypeStruct(shape, jnp.float32)
+    variables = jax.eval_shape(model.init, jax.random.key(0), images)
+    start = time.perf_counter()
+    lowered = jax.jit(lambda v, x: model.apply(v, x)["layers"]).lower(variables, images)
+    compiled = lowered.compile()
+    memory = compiled.memory_analysis()
+    row = {"size": args.size, "resolution": args.resolution, "frames": args.frames, "batch": args.batch,
+           "dtype": args.dtype, "scan": args.scan, "compile_s": time.perf_counter() - start,
+           "hlo_MB": len(lowered.as_text()) / 2**20,
+           "temp_GiB": memory.temp_size_in_bytes / 2**30 if memory is not None else None}
+    report(f"backbone_compile_{args.size}_{args.resolution}_s{args.frames}_{args.dtype}"
+           + ("_scan" if args.scan else ""), [row], list(row))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import os
 import platform
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(os.environ.get("BENCHMARK_RESULTS", Path(__file__).parent / "results"))
 
 
 def machine() -> dict:
@@ -41,6 +41,44 @@ def time_compiled(fn, args: tuple, repeats: int):
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - start)
     return compiled, compile_s, times
+
+
+# Dense peak TFLOP/s per device kind (vendor data sheets, SXM parts, no sparsity), by compute dtype.
+PEAK_TFLOPS = {
+    "H100": {"bfloat16": 989.0, "float32": 67.0},
+    "H200": {"bfloat16": 989.0, "float32": 67.0},
+    "A100": {"bfloat16": 312.0, "float32": 19.5},
+    "TPU v5 lite": {"bfloat16": 197.0, "float32": 197.0 / 4},
+    "TPU v4": {"bfloat16": 275.0, "float32": 275.0 / 4},
+}
+
+
+def peak_tflops(dtype: str) -> float | None:
+    """The device's dense peak for dtype, or None when it is not in PEAK_TFLOPS (CPUs among them)."""
+    import jax
+
+    kind = jax.devices()[0].device_kind
+    return next((peaks[dtype] for name, peaks in PEAK_TFLOPS.items() if name.lower() in kind.lower()), None)
+
+
+def cost_and_memory(compiled, seconds: float, dtype: str) -> dict:
+    """XLA's FLOP count, model FLOP utilisation against the device's peak, and peak memory: XLA's own estimate
+    (arguments + outputs + temporaries) and, where the device reports it, its allocator's peak."""
+    import jax
+
+    cost = compiled.cost_analysis() if hasattr(compiled, "cost_analysis") else None
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = (cost or {}).get("flops")
+    peak = peak_tflops(dtype)
+    memory = compiled.memory_analysis()
+    xla_bytes = None if memory is None else (memory.argument_size_in_bytes + memory.output_size_in_bytes
+                                             + memory.temp_size_in_bytes)
+    stats = jax.devices()[0].memory_stats() or {}
+    return {"tflop": flops / 1e12 if flops else None,
+            "tflop_per_s": flops / seconds / 1e12 if flops else None,
+            "mfu": flops / seconds / (peak * 1e12) if flops and peak else None,
+            "xla_memory_gib": xla_bytes / 2**30 if xla_bytes is not None else None,
+            "device_peak_gib": stats["peak_bytes_in_use"] / 2**30 if "peak_bytes_in_use" in stats else None}
 
 
 def report(name: str, rows: list[dict], columns: list[str]) -> Path:

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report, time_compiled
+from common import cost_and_memory, report, time_compiled
 
 from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset
 from unipr3d_jax.config import PRESETS
@@ -27,22 +27,28 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--lora-rank", type=int, default=8)
+    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
+    parser.add_argument("--attention", choices=["default", "xla", "cudnn"], default="default")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--name", help="JSON name under benchmarks/results (default from the settings)")
     args = parser.parse_args()
     height, width = (int(v) for v in args.resolution.split("x"))
-    config = UniPR3DConfig(preset(args.size, lora_rank=args.lora_rank), HeadConfig())
+    implementation = None if args.attention == "default" else args.attention
+    config = UniPR3DConfig(preset(args.size, lora_rank=args.lora_rank, compute_dtype=args.dtype,
+                                  attention_implementation=implementation), HeadConfig())
     model, variables = init_unipr3d(config, jax.random.key(0))
     images = jax.random.uniform(jax.random.key(1), (args.batch, args.frames, height, width, 3), jnp.float32)
-    _, compile_s, times = time_compiled(model.apply, (variables, images), args.repeats)
+    compiled, compile_s, times = time_compiled(model.apply, (variables, images), args.repeats)
     latency = statistics.median(times)
     row = {
         "backbone": args.size, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,
         "lora_rank": args.lora_rank, "resolution": args.resolution, "frames": args.frames, "batch": args.batch,
-        "dtype": "float32", "compile_s": compile_s, "latency_ms": latency * 1e3,
+        "dtype": args.dtype, "attention": args.attention, "compile_s": compile_s, "latency_ms": latency * 1e3,
         "images_per_s": args.batch * args.frames / latency, "sequences_per_s": args.batch / latency,
+        **cost_and_memory(compiled, latency, args.dtype),
     }
-    name = args.name or f"descriptor_{args.size}_{args.resolution}_s{args.frames}_b{args.batch}"
+    settings = f"{args.size}_{args.resolution}_s{args.frames}_b{args.batch}_{args.attention}_{args.dtype}"
+    name = args.name or f"descriptor_{settings}"
     report(name, [row], list(row))
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from ml_collections import ConfigDict
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import report
+from common import cost_and_memory, report
 
 from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
 from unipr3d_jax.model import UniPR3D, init_unipr3d
@@ -45,6 +45,7 @@ def main() -> None:
     parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     parser.add_argument("--remat", nargs="+", default=["none", "full"])
     parser.add_argument("--small-heads", action="store_true", help="the tiny test heads instead of the real sizes")
+    parser.add_argument("--scan", action="store_true", help="the layer pairs as one scanned block")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     height, width = (int(v) for v in args.resolution.split("x"))
@@ -56,7 +57,8 @@ def main() -> None:
     rows = []
     for dtype in args.dtypes:
         for remat in args.remat:
-            config = UniPR3DConfig(preset(args.size, lora_rank=8, compute_dtype=dtype, remat=remat), heads)
+            config = UniPR3DConfig(preset(args.size, lora_rank=8, compute_dtype=dtype, remat=remat,
+                                                   scan_layers=args.scan), heads)
             _, variables = init_unipr3d(config, jax.random.key(0))
             optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), 4)
             paths = trainable_paths(variables, ("heads", "lora"))
@@ -78,9 +80,11 @@ def main() -> None:
                 times.append(time.perf_counter() - start)
             latency = statistics.median(times)
             rows.append({"size": args.size, "resolution": args.resolution, "frames": args.frames,
-                         "sequences": args.queries * items, "dtype": dtype, "remat": remat, "compile_s": compile_s,
+                         "sequences": args.queries * items, "dtype": dtype, "remat": remat, "scan": args.scan,
+                         "compile_s": compile_s,
                          "step_ms": latency * 1e3, "images_per_s": images[:, :, :, 0, 0, 0].size / latency,
-                         "temp_MB": getattr(memory, "temp_size_in_bytes", 0) / 2 ** 20})
+                         "temp_MB": getattr(memory, "temp_size_in_bytes", 0) / 2 ** 20,
+                         **cost_and_memory(compiled, latency, dtype)})
     report(f"train_step_{args.size}_{args.resolution}_S{args.frames}", rows, list(rows[0]))
 
 

@@ -1,7 +1,17 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 # Before JAX initialises: 8 simulated CPU devices for sharding tests.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+# One compilation cache for the whole run, inherited by the test workers, the training subprocesses and the notebook
+# kernels: the same tiny programs compiled again elsewhere are read back instead (compiles dominate the suite).
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="unipr3d-jax-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 from pathlib import Path  # noqa: E402
 

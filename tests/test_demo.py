@@ -21,6 +21,7 @@ spec.loader.exec_module(demo)
 def get_config():
     c = demo.get_config()
     c.max_steps, c.checkpoint.every_steps = 3, 2
+    c.data.cities = c.data.cities[:3]
     c.mining.pool_size = 16
     c.mesh.devices = 4  # of the 8 simulated ones: the batch of 4 split 4 ways
     return c
