@@ -13,16 +13,21 @@ HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_d
                    token_post_hidden_dim=16, token_dim=16)
 
 
+def _random_model(depth: int, seed: int):
+    """(config, variables, images) of a random tiny model with `depth` layer pairs."""
+    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=depth, dino_depth=1,
+                                  lora_rank=4), HEADS)
+    _, variables = init_unipr3d(config, jax.random.key(seed))
+    # Non-zero adapters, so the LoRA path is exercised too.
+    variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(seed + 1), a.shape) * 0.1,
+                                     variables["lora"])
+    images = jax.random.uniform(jax.random.key(seed + 2), (2, 2, 28, 42, 3))
+    return config, variables, images
+
+
 @pytest.fixture(scope="module")
 def setup():
-    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1,
-                                  lora_rank=4), HEADS)
-    _, variables = init_unipr3d(config, jax.random.key(0))
-    # Non-zero adapters, so the LoRA path is exercised too.
-    variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(1), a.shape) * 0.1,
-                                     variables["lora"])
-    images = jax.random.uniform(jax.random.key(2), (2, 2, 28, 42, 3))
-    return config, variables, images
+    return _random_model(depth=1, seed=0)
 
 
 def _variant(config, **changes):
@@ -72,13 +77,7 @@ def test_loaded_models_compute_in_bfloat16_on_accelerators_only(tmp_path, fixtur
 
 @pytest.fixture(scope="module")
 def three_pairs():
-    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=3, dino_depth=1,
-                                  lora_rank=4), HEADS)
-    _, variables = init_unipr3d(config, jax.random.key(3))
-    variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(4), a.shape) * 0.1,
-                                     variables["lora"])
-    images = jax.random.uniform(jax.random.key(5), (2, 2, 28, 42, 3))
-    return config, variables, images
+    return _random_model(depth=3, seed=3)
 
 
 def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
