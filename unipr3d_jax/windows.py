@@ -8,6 +8,7 @@ Windows are anchor-first (centre frame, then the others in time order), as in th
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -58,18 +59,14 @@ def sliding_window_descriptors(model, variables, load_frames: Callable[[np.ndarr
     return np.concatenate(out)
 
 
-_CACHE: dict = {}
-
-
+@functools.lru_cache(maxsize=4)
 def _compiled(model):
     """(encode, describe) jitted once per model. describe(variables, frames, tokens, rows) gathers the windows'
     frames and DINOv2 outputs by the (batch, length) row indices and runs the rest of the model on them."""
-    if model not in _CACHE:
-        config = model.config.backbone
+    config = model.config.backbone
 
-        def describe(variables, frames, tokens, rows):
-            dino = {k: v[rows] for k, v in tokens.items()}
-            return model.apply(variables, frames[rows], dino=dino)
+    def describe(variables, frames, tokens, rows):
+        dino = {k: v[rows] for k, v in tokens.items()}
+        return model.apply(variables, frames[rows], dino=dino)
 
-        _CACHE[model] = (jax.jit(lambda v, x: encode_frames(config, v, x)), jax.jit(describe))
-    return _CACHE[model]
+    return jax.jit(lambda v, x: encode_frames(config, v, x)), jax.jit(describe)
