@@ -21,7 +21,8 @@ from common import report
 from unipr3d_jax import load_unipr3d
 from unipr3d_jax.data.synthetic import write_vg
 from unipr3d_jax.data.vg_format import vg_places
-from unipr3d_jax.evaluation import compute_descriptors
+from unipr3d_jax.data.pipelines import LoadFrames
+from unipr3d_jax.inference import Describer
 from unipr3d_jax.retrieval import recall_at_k, search
 
 REPO = Path(__file__).parent.parent
@@ -40,8 +41,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         write_vg(Path(tmp), database=args.database, queries=args.queries, size_hw=size, workers=2)
         places = vg_places(tmp)
-        database = compute_descriptors(model, variables, places, "database", size, 16)
-        queries = compute_descriptors(model, variables, places, "queries", size, 16)
+        describe, load = Describer(model, variables, batch_size=16), LoadFrames(places.root, size)
+        database, queries = describe(places.database, load), describe(places.queries, load)
     rows, reference = [], None
     for dtype in ("float32", "float16"):
         _, neighbours = search(queries, database.astype(dtype), 10)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Every accelerator benchmark in one go, cut off at 7.5 minutes in all (the limits below; not yet run on a GPU): VGGT-1B backbone and the full UniPR-3D
+# Every accelerator benchmark in one go, cut off at 9 minutes in all (the limits below; not yet run on a GPU): VGGT-1B backbone and the full UniPR-3D
 # descriptor at 392x518, single frame and 5-frame sequences, float32 and bfloat16, XLA and cuDNN attention; the
-# seq5 train step in bfloat16; exact search. Writes benchmarks/results/*.json (or $BENCHMARK_RESULTS/), and copies
+# seq5 train step in bfloat16; exact search; the inference engine on every device, with the frame cache. Writes benchmarks/results/*.json (or $BENCHMARK_RESULTS/), and copies
 # them to $OUT when set.
 #
 #   bash benchmarks/gpu_suite.sh            # with the project installed in the current Python
@@ -37,6 +37,8 @@ if [ "$backend" = "gpu" ]; then
   run 120 benchmarks/train_step.py --size vggt_1b --resolution 392x518 --frames 5 --queries 1 --negatives 8 \
     --dtypes bfloat16 --remat full --scan --repeats 3
   run 40 benchmarks/search.py --sizes 100000 1000000 --dtype float16
+  devices=$($PYTHON -c 'import jax; print(jax.device_count())')
+  run 90 benchmarks/inference.py "${full[@]}" --devices "$devices" --images 32 --frames 20
 else
   echo "no GPU (backend: $backend): checking the suite at tiny sizes on CPU (results in a temporary folder)"
   export BENCHMARK_RESULTS=${BENCHMARK_RESULTS:-$(mktemp -d)}
@@ -46,6 +48,7 @@ else
   run 180 benchmarks/train_step.py "${tiny[@]}" --frames 3 --queries 1 --negatives 2 --dtypes bfloat16 \
     --remat full --small-heads --repeats 2
   run 120 benchmarks/search.py --sizes 10000 --dtype float16
+  run 120 benchmarks/inference.py --size tiny --resolution 56x70 --images 16 --frames 10
 fi
 
 if [ -n "${OUT:-}" ]; then

@@ -1,4 +1,4 @@
-"""Images per second decoded and resized (Pillow-equivalent bilinear to 392x518) by the evaluation pipeline, per
+"""Images per second decoded and resized (Pillow-equivalent bilinear to 392x518) by the inference engine's loader, per
 number of decoding worker processes, on a generated street world of 480x640 JPEGs (MSLS's image size). With 0
 workers grain still reads ahead with threads in the main process.
 
@@ -16,8 +16,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import report
 
-from unipr3d_jax.data.pipelines import eval_stream, to_iterator
+from unipr3d_jax.data.pipelines import LoadFrames, to_iterator
 from unipr3d_jax.data.synthetic import write_vg
+from unipr3d_jax.inference import loaded_batches, plan_batches
 from unipr3d_jax.data.vg_format import vg_places
 
 
@@ -34,11 +35,13 @@ def main() -> None:
         write_vg(Path(tmp), database=args.images, queries=1, size_hw=(480, 640), workers=2)
         places = vg_places(tmp)
         for workers in args.workers:
-            iterator = to_iterator(eval_stream(places, "database", size_hw, args.batch), workers=workers)
+            plan = plan_batches(len(places.database), args.batch)
+            batches = loaded_batches(plan, places.database, LoadFrames(places.root, size_hw), args.batch)
+            iterator = to_iterator(batches, workers=workers)
             next(iterator)  # worker start-up and the first batch are not counted
             start, count = time.perf_counter(), 0
-            for batch in iterator:
-                count += int(batch["valid"].sum())
+            for batch, _ in zip(plan[1:], iterator):
+                count += batch.count
             seconds = time.perf_counter() - start
             del iterator  # stops the worker processes before their files are deleted
             rows.append({"workers": workers, "images": count, "source": "480x640 JPEG", "target": args.size,

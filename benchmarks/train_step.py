@@ -22,14 +22,8 @@ from common import cost_and_memory, report
 from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, trainable_paths
-from unipr3d_jax.training.step import (
-    compile_train_step,
-    global_batch,
-    loss_function,
-    make_mesh,
-    new_state,
-    place,
-)
+from unipr3d_jax.sharding import global_batch, make_mesh, put_on_mesh
+from unipr3d_jax.training.step import compile_train_step, loss_function, new_state
 
 OPTIMIZER = ConfigDict(dict(learning_rate=1e-5, weight_decay=9.5e-9, b1=0.9, b2=0.999, eps=1e-8, schedule="linear",
                             end_factor=0.2, decay_steps=4000, warmup_epochs=0.5, total_steps=0))
@@ -63,7 +57,7 @@ def main() -> None:
             optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), 4)
             paths = trainable_paths(variables, ("heads", "lora"))
             state = new_state(variables, optimizer, paths, 0)
-            state = place(mesh, state)
+            state = put_on_mesh(mesh, state)
             step = compile_train_step(mesh, state, model=UniPR3D(config), loss_fn=loss_function(
                 ConfigDict(dict(name="semi_hard_triplet", margin=0.1)), 2), optimizer=optimizer, paths=paths)
             batch = global_batch(mesh, {"images": images})

@@ -1,9 +1,11 @@
 """Evaluation settings: `python eval.py --config configs/eval.py:msls_val,nordland --config.checkpoint=...`.
 
-The part after the colon lists the datasets (names in unipr3d_jax.evaluation.DATASET_FOLDERS).
+The part after the colon lists the datasets (names in unipr3d_jax.data.registry.DATASETS).
 """
 
 from ml_collections import config_dict
+
+from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 
 
 def get_config(datasets: str = "msls_val"):
@@ -24,4 +26,7 @@ def get_config(datasets: str = "msls_val"):
     config.top_k = 25  # predictions saved per query (and written to the MSLS challenge submission)
     config.chunk_size = 65536  # database descriptors searched at a time
     config.store_dtype = "float32"  # database descriptors on disk: float32 or float16
+    config.search_mode = "stream"  # or "resident": the database held split over the devices (must fit them)
+    # Several hosts, as in training: every process describes its share, process 0 searches and writes.
+    config.distributed = config_dict.ConfigDict(dict(DISTRIBUTED_DEFAULTS))
     return config

@@ -1,13 +1,14 @@
-"""Grain pipelines: padded evaluation batches, GSV-Cities place batches, MSLS training tuples, exact resumption."""
+"""Grain pipelines: process shards, GSV-Cities place batches, MSLS training tuples, exact resumption."""
 
+import grain
 import numpy as np
 import pytest
 
 from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
-from unipr3d_jax.data import DatasetError, PlaceSet
+from unipr3d_jax.data import DatasetError
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.data.msls import msls_training_set
-from unipr3d_jax.data.pipelines import (eval_stream, gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
+from unipr3d_jax.data.pipelines import (gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
                                         to_iterator)
 
 SIZE = (28, 42)
@@ -25,21 +26,9 @@ def _take(iterator, n):
     return [next(iterator) for _ in range(n)]
 
 
-def test_eval_stream_pads_the_last_batch(image_root):
-    items = tuple((f"img{i:02d}.jpg", f"img{i + 1:02d}.jpg") for i in range(5))
-    places = PlaceSet("pairs", image_root, items, items[:1], (np.array([0]),))
-    batches = list(eval_stream(places, "database", SIZE, batch_size=2))
-    assert len(batches) == 3 and all(b["images"].shape == (2, 2, *SIZE, 3) for b in batches)
-    assert [b["valid"].tolist() for b in batches] == [[True, True], [True, True], [True, False]]
-    assert [b["index"].tolist() for b in batches] == [[0, 1], [2, 3], [4, 0]]
-    np.testing.assert_array_equal(batches[1]["images"][1, 1], load_image(image_root / "img04.jpg", SIZE))
-    assert not batches[2]["images"][1].any()
-
-
 def test_sharding_splits_without_overlap(image_root):
-    items = tuple((f"img{i:02d}.jpg",) for i in range(7))
-    dataset = eval_stream(PlaceSet("x", image_root, items, items[:1], (np.array([0]),)), "database", SIZE, 1)
-    shards = [[int(b["index"][0]) for b in shard_for_process(dataset, i, 3)] for i in range(3)]
+    dataset = grain.MapDataset.range(7)
+    shards = [list(shard_for_process(dataset, i, 3)) for i in range(3)]
     assert shards == [[0, 3, 6], [1, 4], [2, 5]]
 
 

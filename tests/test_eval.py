@@ -12,10 +12,12 @@ from unipr3d_jax import load_unipr3d
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data import PlaceSet
 from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.salad_lists import nordland
 from unipr3d_jax.data.synthetic import write_vg
 from unipr3d_jax.data.vg_format import tokyo247
-from unipr3d_jax.evaluation import compute_descriptors, jitted_apply, write_challenge_submission
+from unipr3d_jax.evaluation import write_challenge_submission
+from unipr3d_jax.inference import Describer
 
 REPO = Path(__file__).parent.parent
 sys.path.insert(0, str(REPO))
@@ -46,6 +48,10 @@ def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
     assert 50.0 <= stored["R@1"] < 52.0 and stored["num_queries"] == 2760 and stored["num_database"] == 27592
     predictions = np.load(tmp_path / "out" / "nordland_predictions.npz")["predictions"]
     assert predictions.shape == (2760, 25) and (predictions[0::2, 0] == 10 * np.arange(0, 2760, 2)).all()
+    config.search_mode, config.workdir = "resident", str(tmp_path / "resident")  # the database over 8 devices
+    assert run(config)["nordland"]["R@5"] == results["nordland"]["R@5"]
+    np.testing.assert_array_equal(np.load(tmp_path / "resident" / "nordland_predictions.npz")["predictions"],
+                                  predictions)
 
 
 def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
@@ -109,12 +115,16 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
     expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5))
     assert abs(stored["R@1"] - expected[1]) < 1e-9 and abs(stored["R@5"] - expected[5]) < 1e-9
 
-    # One compilation for every pass: batches are padded to a fixed shape (8 items in batches of 3: the last has 2).
-    compute_descriptors(model, variables, places, "database", size, 3)
-    compiled = jitted_apply(model)._cache_size()
-    compute_descriptors(model, variables, places, "queries", size, 3)
-    compute_descriptors(model, variables, places, "database", size, 3)
-    assert jitted_apply(model)._cache_size() == compiled
+    # One compilation for every pass: batches are padded to a fixed shape (8 items in batches of 3 rounded up to
+    # the 8 devices). The windows share frames, so they run through the frame cache.
+    describer = Describer(model, variables, batch_size=3)
+    load = LoadFrames(places.root, size)
+    describer(places.database, load)
+    compiled = {name: p._cache_size() for name, p in describer.programs.items()}
+    describer(places.queries, load)
+    describer(places.database, load)
+    assert {name: p._cache_size() for name, p in describer.programs.items()} == compiled
+    assert compiled["encode_into"] == compiled["from_cache"] == 1
 
 
 def test_sequence_length_sweep_expands_only_sequence_sets():
@@ -124,3 +134,16 @@ def test_sequence_length_sweep_expands_only_sequence_sets():
     config.sequence_lengths = (3, 5, 10, 15)
     assert list(_runs(config)) == [("nordland", "nordland", 5)] + [
         (f"{name}@{n}", name, n) for name in ("nordland_seq", "oxford1") for n in (3, 5, 10, 15)]
+
+
+def registry_rows() -> list[str]:
+    from unipr3d_jax.data.registry import DATASETS
+
+    return [f"| `{name}` | `{spec.folder}/` | {'sequences' if spec.sequences else 'single images'} | "
+            f"{spec.positives} |" for name, spec in DATASETS.items()]
+
+
+def test_readme_dataset_table_is_the_registry():
+    readme = (REPO / "README.md").read_text()
+    table = readme[readme.index("| name | folder under `data_root` |"):].split("\n\n")[0].splitlines()[2:]
+    assert table == registry_rows()

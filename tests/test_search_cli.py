@@ -37,10 +37,15 @@ def _mkdir(folder, name):
 
 def test_build_append_query(setup, capsys):
     from unipr3d_jax import load_unipr3d
-    from unipr3d_jax.evaluation import jitted_apply
+    from unipr3d_jax.inference import compiled_programs
+    from unipr3d_jax.sharding import make_mesh
 
     root = setup
-    compiled = jitted_apply(load_unipr3d(root / "model")[0])._cache_size()
+
+    def compilations():
+        return sum(p._cache_size() for p in compiled_programs(load_unipr3d(root / "model")[0], make_mesh()).values())
+
+    compiled = compilations()
     index = root / "index"
     common = ["--index", str(index), "--checkpoint", str(root / "model"), "--size", SIZE]
     assert main(["build", "--images", str(root / "walk1"), "--positions", str(root / "walk1.csv"), *common]) == 0
@@ -55,7 +60,7 @@ def test_build_append_query(setup, capsys):
     assert sorted(p.name for p in (root / "grids").glob("*_matches.jpg")) == ["new_000_matches.jpg",
                                                                              "new_001_matches.jpg"]
     # Three commands over 6, 4 and 2 images, each loading the model again: at most one new compilation in all.
-    assert jitted_apply(load_unipr3d(root / "model")[0])._cache_size() - compiled <= 1
+    assert compilations() - compiled <= 1
 
 
 def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir):
@@ -71,11 +76,13 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     assert np.load(index / "descriptors.npy").shape == (4, 352)  # 6 frames, windows of 3
     # Windows reuse each frame's DINOv2 pass; the descriptors are those of describing each window on its own.
     from unipr3d_jax import load_unipr3d
-    from unipr3d_jax.search import describe, make_items
+    from unipr3d_jax.data.decode import load_image
+    from unipr3d_jax.search import make_items
 
     model, variables = load_unipr3d(root / "model")
     items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)
-    naive = describe(model, variables, items, tuple(int(v) for v in SIZE.split("x")))
+    size = tuple(int(v) for v in SIZE.split("x"))
+    naive = np.asarray(model.apply(variables, np.stack([[load_image(p, size) for p in item] for item in items])))
     np.testing.assert_allclose(np.load(index / "descriptors.npy"), naive, atol=2e-6, rtol=0)
     other = root / "model_base_only"
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(other), "--dino-num-heads", "4",

@@ -10,14 +10,8 @@ from ml_collections import ConfigDict
 from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, trainable_paths
-from unipr3d_jax.training.step import (
-    compile_train_step,
-    global_batch,
-    loss_function,
-    make_mesh,
-    new_state,
-    place,
-)
+from unipr3d_jax.sharding import global_batch, make_mesh, put_on_mesh
+from unipr3d_jax.training.step import compile_train_step, loss_function, new_state
 
 HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_dim=32, token_mid_dim=16,
                    token_post_hidden_dim=16, token_dim=16)
@@ -46,7 +40,7 @@ def _train(model, variables, images, mesh, accumulation=2, groups=("heads", "lor
     optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), accumulation)
     paths = trainable_paths(variables, groups)
     state = jax.tree.map(jnp.array, new_state(variables, optimizer, paths, seed=5))  # donated: copy
-    state = place(mesh, state)
+    state = put_on_mesh(mesh, state)
     key = (mesh.devices.shape, accumulation)
     if key not in _compiled:
         _compiled[key] = compile_train_step(mesh, state, model=model, loss_fn=loss_function(TRIPLET, 2),

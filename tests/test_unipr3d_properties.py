@@ -140,25 +140,3 @@ def test_assignment_maps_follow_the_dustbin_and_the_frame_mask(model_and_variabl
     # sequence sum to the number of clusters, up to the few Sinkhorn iterations.
     for m in maps.values():
         np.testing.assert_allclose(m.sum(axis=(1, 2, 3)), HEADS.num_clusters, rtol=0.02)
-
-
-def test_sliding_windows_reuse_dino_and_match_the_naive_path(model_and_variables):
-    from unipr3d_jax.windows import _compiled, sliding_window_descriptors, window_frames
-
-    model, variables = model_and_variables
-    frames = np.asarray(_images(1, 11, seed=5)[0])
-    loaded = []
-
-    def load_frames(indices):
-        loaded.extend(indices.tolist())
-        return frames[indices]
-
-    ours = sliding_window_descriptors(model, variables, load_frames, len(frames), length=5, batch_size=4)
-    windows = window_frames(len(frames), 5)
-    assert windows[0].tolist() == [2, 0, 1, 3, 4] and len(windows) == 7
-    naive = np.concatenate([np.asarray(model.apply(variables, frames[windows[i:i + 4]])) for i in (0, 4)])
-    np.testing.assert_allclose(ours, naive, atol=2e-6, rtol=0)
-    # 7 windows of 5: 35 DINOv2 passes the naive way; here 4 to start and 4 per batch of (up to) 4 windows.
-    assert len(loaded) == 4 + 2 * 4 and set(loaded) == set(range(11))
-    encode, describe = _compiled(model)
-    assert encode._cache_size() == 1 and describe._cache_size() == 1

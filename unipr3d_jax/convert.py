@@ -317,20 +317,25 @@ def check_output_free(dst: str | os.PathLike) -> Path:
     return dst
 
 
-def write_converted(dst: str | os.PathLike, config: BackboneConfig | UniPR3DConfig, variables, report) -> Path:
-    """Writes variables (Orbax), config and report into a temporary sibling, then renames it to dst."""
+def this_process_checkpointer():
+    """An Orbax checkpointer that this process uses alone: a model directory is written by one process (also inside
+    a multi-process training run, which exports from process 0) and read by each process on its own."""
     import orbax.checkpoint as ocp
 
+    alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
+                                               active_processes={jax.process_index()})
+    return ocp.StandardCheckpointer(multiprocessing_options=alone)
+
+
+def write_converted(dst: str | os.PathLike, config: BackboneConfig | UniPR3DConfig, variables, report) -> Path:
+    """Writes variables (Orbax), config and report into a temporary sibling, then renames it to dst."""
     dst = check_output_free(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     staging = dst.parent / f".{dst.name}.partial-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     try:
-        # This process alone writes (also inside a multi-process training run, which exports from process 0).
-        alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
-                                                   active_processes={jax.process_index()})
-        checkpointer = ocp.StandardCheckpointer(multiprocessing_options=alone)
+        checkpointer = this_process_checkpointer()
         checkpointer.save(staging / VARIABLES_DIR, variables)
         checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_json(config) + "\n")

@@ -22,7 +22,9 @@ from pathlib import Path
 import jax
 
 from unipr3d_jax.data import msls, synthetic
-from unipr3d_jax.evaluation import compute_descriptors, evaluate, load_dataset
+from unipr3d_jax.data.registry import load_dataset
+from unipr3d_jax.evaluation import evaluate_places
+from unipr3d_jax.inference import Describer
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
 TABLE_KS = (1, 5, 10)
@@ -53,13 +55,10 @@ def ensure_world(root: Path, train_cities, train_frames: int, val_frames: int, r
 
 def recalls(model, variables, data_root: Path, size_hw, batch_size: int) -> dict:
     """Single-frame and 5-frame Recall@k on the MSLS val cities of the world."""
-    table = {}
-    for name, length in (("single frame", 1), ("sequence of 5", 5)):
-        places = load_dataset("msls_val_seq", data_root, length)
-        database = compute_descriptors(model, variables, places, "database", size_hw, batch_size)
-        queries = compute_descriptors(model, variables, places, "queries", size_hw, batch_size)
-        table[name] = evaluate(places, database, queries, TABLE_KS)["metrics"]
-    return table
+    describer = Describer(model, variables, batch_size=batch_size)
+    return {name: evaluate_places(describer, load_dataset("msls_val_seq", data_root, length), size_hw,
+                                  TABLE_KS)["metrics"]
+            for name, length in (("single frame", 1), ("sequence of 5", 5))}
 
 
 def format_tables(before: dict, after: dict) -> str:

@@ -21,6 +21,7 @@ from unipr3d_jax.convert import (
     convert_source,
     lora_description,
     target_shapes,
+    this_process_checkpointer,
 )
 from unipr3d_jax.layer_stacking import stack_layers, unstack_layers
 from unipr3d_jax.lora import LORA_COLLECTION
@@ -108,8 +109,6 @@ def _load(src: Path, kind: type, overrides: dict):
 
 
 def _load_converted(directory: Path, overrides: dict):
-    import orbax.checkpoint as ocp
-
     config_path = directory / CONFIG_FILE
     if not config_path.is_file() or not (directory / VARIABLES_DIR).is_dir():
         raise FileNotFoundError(f"{directory}: not a converted model (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
@@ -123,7 +122,7 @@ def _load_converted(directory: Path, overrides: dict):
     else:
         config = config.replace(**overrides)
     expected = target_shapes(config)
-    checkpointer = ocp.StandardCheckpointer()
+    checkpointer = this_process_checkpointer()
     stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
     stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
     if stored_shapes != expected:
@@ -133,5 +132,7 @@ def _load_converted(directory: Path, overrides: dict):
                        for p, s in expected.items() if p in stored_shapes and stored_shapes[p] != s)
         raise ConversionError(f"{directory}: stored variables do not match {CONFIG_FILE}: missing {missing}, "
                               f"unexpected {extra}, shape mismatches {wrong}")
-    target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32) for p, s in expected.items()})
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # not the devices of the process that wrote it
+    target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
+                                           for p, s in expected.items()})
     return config, checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)

@@ -1,8 +1,10 @@
 """Exact nearest-neighbour search over descriptor databases of any size, and Recall@k as the field computes it.
 
-Search streams the database in chunks and keeps a running top-K per query, so memory is bounded by the chunk, not
-the database; the database can live in a memory-mapped file (float32 or float16). Distances are squared L2 in
-float32; ties go to the lower database index, as a stable sort would order them.
+`search` streams the database in chunks and keeps a running top-K per query, so memory is bounded by the chunk, not
+the database; the database can live in a memory-mapped file (float32 or float16). `resident_search` holds the
+database on the devices, split into one shard each, for databases that fit their memory together: every device ranks
+its own shard and the per-device lists are gathered and merged. Distances are squared L2 in float32; ties go to the
+lower database index, as a stable sort would order them.
 """
 
 from __future__ import annotations
@@ -35,12 +37,19 @@ def recall_at_k(predictions: np.ndarray, positives: Sequence[np.ndarray], ks=(1,
     return {k: float(np.mean(first_hit < k)) for k in ks}
 
 
+def _squared_distances(queries, rows):
+    rows = rows.astype(jnp.float32)
+    return jnp.sum(queries ** 2, axis=1, keepdims=True) - 2.0 * queries @ rows.T + jnp.sum(rows ** 2, axis=1)[None, :]
+
+
+def _index_dtype():
+    return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
+
+
 @functools.partial(jax.jit, static_argnames="k")
 def _merge_chunk(queries, chunk, offset, best_distances, best_indices, k: int):
-    chunk = chunk.astype(jnp.float32)
-    distances = (jnp.sum(queries ** 2, axis=1, keepdims=True) - 2.0 * queries @ chunk.T
-                 + jnp.sum(chunk ** 2, axis=1)[None, :])
-    indices = offset + jnp.arange(chunk.shape[0], dtype=jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
+    distances = _squared_distances(queries, chunk)
+    indices = offset + jnp.arange(chunk.shape[0], dtype=_index_dtype())
     # Earlier candidates first: lax.top_k keeps the lower position among equal values, i.e. the lower index.
     all_distances = jnp.concatenate([best_distances, distances], axis=1)
     all_indices = jnp.concatenate([best_indices, jnp.broadcast_to(indices, distances.shape)], axis=1)
@@ -73,6 +82,58 @@ def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence
         best_d, best_i = _merge_chunk(q, jax.device_put(rows, replicated), start, best_d, best_i, k)
         previous.block_until_ready()  # at most two chunks in flight: asynchronous dispatch would queue them all
     return np.asarray(best_d)[:len(queries)], np.asarray(best_i)[:len(queries)].astype(np.int64)
+
+
+def resident_search(queries, database, k: int, devices: Sequence | None = None, query_block: int = 1024):
+    """The same result as `search`, with the database resident on `devices` (default: all local devices) in equal
+    row shards (the last padded), queries `query_block` at a time.
+
+    Each device takes the top k of its shard (ties to the lower position), the lists are gathered in device order
+    and merged by one more top k, which keeps the earlier device among equal distances: ties go to the lower index.
+    A float16 database stays float16 on the devices; each shard is widened to float32 as it is searched.
+    """
+    queries = np.asarray(queries, np.float32)
+    num_database, dim = database.shape
+    if num_database < k:
+        raise ValueError(f"k={k} is larger than the database ({num_database} descriptors)")
+    if queries.shape[1] != dim:
+        raise ValueError(f"query dimension {queries.shape[1]} differs from the database's {dim}")
+    devices = list(devices) if devices is not None else jax.local_devices()
+    mesh = Mesh(np.asarray(devices), ("database",))
+    shard_rows = max(-(-num_database // len(devices)), k)
+    by_rows = NamedSharding(mesh, PartitionSpec("database"))
+
+    def rows_of(index):
+        start, stop = index[0].indices(shard_rows * len(devices))[:2]
+        rows = np.asarray(database[min(start, num_database):min(stop, num_database)])
+        return np.concatenate([rows, np.zeros((stop - start - len(rows), dim), rows.dtype)])
+
+    shards = jax.make_array_from_callback((shard_rows * len(devices), dim), by_rows, rows_of)
+    ranked = _resident_top_k(mesh, shard_rows, num_database, k)
+    block = min(query_block, len(queries))
+    distances, indices = [], []
+    for start in range(0, len(queries), block):
+        q = queries[start:start + block]
+        d, i = ranked(jax.device_put(np.pad(q, ((0, block - len(q)), (0, 0))), NamedSharding(mesh, PartitionSpec())),
+                      shards)
+        distances.append(np.asarray(d)[:len(q)])
+        indices.append(np.asarray(i)[:len(q)])
+    return np.concatenate(distances), np.concatenate(indices).astype(np.int64)
+
+
+@functools.lru_cache(maxsize=8)
+def _resident_top_k(mesh, shard_rows: int, num_database: int, k: int):
+    def per_device(queries, shard):
+        offset = jax.lax.axis_index("database") * shard_rows
+        indices = offset + jnp.arange(shard_rows, dtype=_index_dtype())
+        distances = jnp.where(indices < num_database, _squared_distances(queries, shard), jnp.inf)
+        negated, position = jax.lax.top_k(-distances, k)
+        gathered = [jax.lax.all_gather(x, "database", axis=1, tiled=True) for x in (negated, indices[position])]
+        negated, position = jax.lax.top_k(gathered[0], k)
+        return -negated, jnp.take_along_axis(gathered[1], position, axis=1)
+
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec("database")),
+                                 out_specs=(PartitionSpec(), PartitionSpec()), check_vma=False))
 
 
 def _chunks(database, chunk_size: int):

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unipr3d_jax.data.decode import load_image, read_rgb
+from unipr3d_jax.data.decode import read_rgb
+from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError
 from unipr3d_jax.data.sequences import anchor_first
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES
@@ -99,33 +100,13 @@ def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
             for i in range(len(frames) - sequence_length + 1)]
 
 
-def describe(model, variables, items: list[list[str]], size_hw, batch_size: int = 8) -> np.ndarray:
-    """Descriptors of the items, in batches padded to `batch_size` so that one compilation serves them all."""
-    from unipr3d_jax.evaluation import jitted_apply
+def describe(model, variables, items: list[list[str]], size_hw, batch_size: int) -> np.ndarray:
+    """Descriptors of the items `make_items` made, on every device; the frames that overlapping windows share go
+    through DINOv2 once (unipr3d_jax.inference)."""
+    from unipr3d_jax.inference import Describer
 
-    apply = jitted_apply(model)
-    out = []
-    for start in range(0, len(items), batch_size):
-        batch = items[start:start + batch_size]
-        images = np.stack([[load_image(p, size_hw) for p in item] for item in batch])
-        padded = np.concatenate([images, np.zeros((batch_size - len(batch),) + images.shape[1:], np.float32)])
-        out.append(np.asarray(apply(variables, padded))[:len(batch)])
-    return np.concatenate(out)
-
-
-def describe_frames(model, variables, frames: list[Path], items: list[list[str]], length: int, size_hw,
-                    batch_size: int) -> np.ndarray:
-    """Descriptors of the items `make_items(frames, length)` made: single frames directly, sliding windows with
-    each frame encoded by DINOv2 once (unipr3d_jax.windows)."""
-    if length == 1:
-        return describe(model, variables, items, size_hw, batch_size)
-    from unipr3d_jax.windows import sliding_window_descriptors
-
-    def load_frames(indices):
-        return np.stack([load_image(frames[i], size_hw) for i in indices])
-
-    return sliding_window_descriptors(model, variables, load_frames, len(frames), length,
-                                      max(batch_size, length - 1))
+    return Describer(model, variables, batch_size=batch_size)(items, LoadFrames(Path(), tuple(size_hw)),
+                                                             desc="describing")
 
 
 def _item_position(item, positions):
@@ -152,7 +133,7 @@ def build(args) -> int:
     frames = list_frames(Path(args.images), index / "frames", args.video_stride)
     positions = read_positions(Path(args.positions)) if args.positions else {}
     items = make_items(frames, args.sequence_length)
-    descriptors = describe_frames(model, variables, frames, items, args.sequence_length, tuple(args.size), args.batch)
+    descriptors = describe(model, variables, items, args.size, args.batch)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
         descriptors = np.concatenate([np.load(index / DESCRIPTORS_FILE), descriptors])
@@ -183,8 +164,7 @@ def query(args) -> int:
         return 1
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
-    descriptors = describe_frames(model, variables, frames, items, identity["sequence_length"],
-                                  tuple(identity["size"]), args.batch)
+    descriptors = describe(model, variables, items, identity["size"], args.batch)
     database = np.load(index / DESCRIPTORS_FILE, mmap_mode="r")
     k = min(args.top_k, len(database))
     distances, neighbours = search(descriptors, database, k)

@@ -1,6 +1,7 @@
 """Manual check (about 2 minutes, not part of the suite): two JAX processes on this machine, one CPU device each,
-connected through jax.distributed (gloo), train the tiny recipe with cached mining; the losses and the exported
-parameters must equal those of one process with two devices.
+connected through jax.distributed (gloo), train the tiny recipe with cached mining and validation on msls_val_seq
+(every process describes its share); the losses, the validation recalls and the exported parameters must equal those
+of one process with two devices. (tests/test_multiprocess_eval.py checks eval.py the same way, in the suite.)
 
     .venv/bin/python tests/manual/two_hosts.py SCRATCH_DIR
 """
@@ -20,18 +21,21 @@ REPO = Path(__file__).resolve().parents[2]
 def _command(root: Path, workdir: Path, *extra: str) -> list[str]:
     return [sys.executable, str(REPO / "train.py"), "--config", f"{REPO / 'configs/seq5.py'}:tiny,cached_mining",
             f"--config.data.root={root}", "--config.data.cities=('trondheim',)", f"--config.workdir={workdir}",
-            "--config.max_steps=6", "--config.validation.dataset=", "--config.checkpoint.every_steps=3",
-            "--config.mining.pool_size=10", "--config.mining.batch_size=2", *extra]
+            "--config.max_steps=6", "--config.checkpoint.every_steps=3", "--config.validation.dataset=msls_val_seq",
+            f"--config.validation.data_root={root.parent}", "--config.validation.sequence_length=3",
+            "--config.validation.every_steps=3", "--config.mining.pool_size=10", "--config.mining.batch_size=2", *extra]
 
 
 def main(out: Path) -> int:
     from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.data.registry import load_dataset
     from unipr3d_jax.data.synthetic import write_msls
     from unipr3d_jax.training.metrics_log import read_metrics
 
     root = out / "msls"
     if not root.exists():
-        write_msls(root, cities=("trondheim",), frames=40, spacing=3.0, sequence_length=20, size_hw=(56, 70))
+        write_msls(root, cities=("trondheim", "cph", "sf"), frames=40, spacing=3.0, sequence_length=20,
+                   size_hw=(56, 70))
     one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
                            JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     hosts = [subprocess.Popen(_command(root, out / "two_processes", "--config.distributed.enabled=True",
@@ -44,12 +48,16 @@ def main(out: Path) -> int:
     if subprocess.run(_command(root, out / "one_process"), env=two_devices).returncode:
         return 1
     losses = [[r["loss"] for r in read_metrics(out / name)] for name in ("two_processes", "one_process")]
+    validation = "val/" + load_dataset("msls_val_seq", root.parent, 3).name
+    recalls = [[{k: v for k, v in r.items() if k.startswith("R@")} for r in read_metrics(out / name, validation)]
+               for name in ("two_processes", "one_process")]
     params = [traverse_util.flatten_dict(jax.device_get(load_unipr3d(out / name / "model")[1]))
               for name in ("two_processes", "one_process")]
     loss_gap = float(np.abs(np.subtract(*losses)).max())
     param_gap = max(float(np.abs(params[0][k] - params[1][k]).max()) for k in params[0])
-    print(f"losses {losses[0]}\nlargest loss difference {loss_gap}, largest parameter difference {param_gap}")
-    return 0 if loss_gap == 0 and param_gap == 0 else 1
+    print(f"losses {losses[0]}\nvalidation {recalls[0]}\nlargest loss difference {loss_gap}, largest parameter "
+          f"difference {param_gap}, same validation recalls: {recalls[0] == recalls[1]}")
+    return 0 if loss_gap == 0 and param_gap == 0 and recalls[0] == recalls[1] and recalls[0] else 1
 
 
 if __name__ == "__main__":

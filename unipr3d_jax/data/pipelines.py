@@ -1,4 +1,4 @@
-"""Grain pipelines: evaluation streams, GSV-Cities place batches and MSLS training tuples.
+"""Grain pipelines: GSV-Cities place batches and MSLS training tuples, and loading frames for every pipeline.
 
 Every pipeline is a `grain.MapDataset` (random access, deterministic given its seed), so a run can shard it by JAX
 process, decode with several worker processes (`to_iterator(..., workers=N)`), and checkpoint and restore its
@@ -79,18 +79,6 @@ def shard_for_process(dataset: grain.MapDataset, index: int | None = None, count
     index = jax.process_index() if index is None else index
     count = jax.process_count() if count is None else count
     return dataset[index::count]
-
-
-def eval_stream(places: PlaceSet, part: str, size_hw: tuple[int, int], batch_size: int) -> grain.MapDataset:
-    """Batches {"images": (B, S, H, W, 3), "index": (B,), "valid": (B,)} of the database or the queries, in order;
-    the last batch is padded and its padding marked invalid, so every batch has one shape (one compilation)."""
-    if part not in ("database", "queries"):
-        raise ValueError(f"part must be 'database' or 'queries', got {part!r}")
-    items = list(getattr(places, part))
-    load = LoadFrames(places.root, tuple(size_hw))
-    dataset = grain.MapDataset.source(items).map_with_index(
-        lambda i, paths: {"images": load(paths), "index": np.int64(i)})
-    return dataset.batch(batch_size, batch_fn=lambda elements: pad_batch(elements, batch_size))
 
 
 def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], places_per_batch: int,

@@ -21,8 +21,11 @@ from tqdm import tqdm
 
 from unipr3d_jax.config import UniPR3DConfig
 from unipr3d_jax.convert import config_from_json, config_json, write_converted
-from unipr3d_jax.evaluation import compute_descriptors, evaluate, load_dataset
+from unipr3d_jax.data.registry import load_dataset
+from unipr3d_jax.evaluation import evaluate_places
+from unipr3d_jax.inference import Describer
 from unipr3d_jax.model import UniPR3D, init_unipr3d
+from unipr3d_jax.sharding import global_batch, initialize_distributed, make_mesh, put_on_mesh, tree_sharding
 from unipr3d_jax.training import mining
 from unipr3d_jax.training.checkpoints import StopRequest, TrainCheckpoints
 from unipr3d_jax.training.data import TrainingData
@@ -30,16 +33,7 @@ from unipr3d_jax.training.metrics_log import MetricsLog
 from unipr3d_jax.training.model_init import initial_model
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, split_variables, trainable_paths
 from unipr3d_jax.training.settings import check_config
-from unipr3d_jax.training.step import (
-    TrainState,
-    compile_train_step,
-    global_batch,
-    loss_function,
-    make_mesh,
-    new_state,
-    place,
-    state_sharding,
-)
+from unipr3d_jax.training.step import TrainState, compile_train_step, loss_function, new_state
 
 _log = logging.getLogger(__name__)
 MODEL_CONFIG_FILE = "model_config.json"
@@ -77,7 +71,7 @@ class Run:
     """One training run in a workdir (fresh or resumed)."""
 
     def __init__(self, config):
-        _initialize_distributed(config.distributed)
+        initialize_distributed(config.distributed)
         check_config(config)
         self.config = config
         self.workdir = Path(config.workdir)
@@ -116,7 +110,7 @@ class Run:
             stage = self.stages[0]
             optimizer, _ = self._optimizer(stage)
             paths = trainable_paths(variables, stage.trainable)
-            state = place(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
+            state = put_on_mesh(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
             return mc, state, {"epoch": 0, "iterator": None, "mined": None}
         return self.restore(latest)
 
@@ -130,7 +124,7 @@ class Run:
         paths = trainable_paths(abstract_vars, stage.trainable)
         like = jax.eval_shape(lambda: new_state(abstract_vars, optimizer, paths, 0))
         like = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), like,
-                            state_sharding(self.mesh, like))
+                            tree_sharding(self.mesh, like))
         state, position = self.checkpoints.restore(step, like)
         _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
         return mc, state, position
@@ -140,7 +134,7 @@ class Run:
         paths = trainable_paths(state.variables, stage.trainable)
         if int(state.step) == stage.start and stage.index > 0:  # a new stage: fresh optimiser for its variables
             trainable, _ = split_variables(state.variables, paths)
-            state = place(self.mesh, state.replace(opt_state=jax.jit(optimizer.init)(trainable)))
+            state = put_on_mesh(self.mesh, state.replace(opt_state=jax.jit(optimizer.init)(trainable)))
         loss_fn = loss_function(self.config.loss, self.config.data.num_positives)
         step_fn = compile_train_step(self.mesh, state, model=model, loss_fn=loss_fn, optimizer=optimizer, paths=paths)
         return state, step_fn, schedule
@@ -247,10 +241,11 @@ class Run:
         if self.validation is None:
             return
         v = self.config.validation
-        size = tuple(self.config.data.image_size)
-        database = compute_descriptors(model, state.variables, self.validation, "database", size, v.batch_size)
-        queries = compute_descriptors(model, state.variables, self.validation, "queries", size, v.batch_size)
-        metrics = evaluate(self.validation, database, queries, tuple(v.ks))["metrics"]
+        describer = Describer(model, state.variables, self.mesh, v.batch_size)
+        outcome = evaluate_places(describer, self.validation, tuple(self.config.data.image_size), tuple(v.ks))
+        if outcome is None:  # every process describes; process 0 searches and logs
+            return
+        metrics = outcome["metrics"]
         recalls = {k: val for k, val in metrics.items() if k.startswith("R@")}
         self.log.write(step, f"val/{self.validation.name}", recalls)
         tqdm.write(f"step {step} {self.validation.name}: " + ", ".join(f"{k} {val:.1f}" for k, val in recalls.items()))
@@ -268,16 +263,6 @@ class Run:
         shutil.rmtree(target, ignore_errors=True)
         report = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
         write_converted(target, mc, variables, report)
-
-
-def _initialize_distributed(settings) -> None:
-    if not settings.enabled:
-        return
-    explicit = {}
-    if settings.coordinator_address:
-        explicit = dict(coordinator_address=settings.coordinator_address, num_processes=settings.num_processes,
-                        process_id=settings.process_id)
-    jax.distributed.initialize(**explicit)
 
 
 def train(config) -> dict:

@@ -10,7 +10,8 @@ import jax
 from ml_collections import ConfigDict
 
 from unipr3d_jax.config import COMPUTE_DTYPES, PRESETS, REMAT_POLICIES, HeadConfig
-from unipr3d_jax.evaluation import DATASET_FOLDERS
+from unipr3d_jax.data.registry import DATASETS, dataset_folder
+from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS
 from unipr3d_jax.training.optimizer import SCHEDULES
 from unipr3d_jax.training.step import LOSSES
@@ -22,7 +23,7 @@ def base_config() -> ConfigDict:
     c.seed = 0
     # Several hosts: jax.distributed.initialize() before anything else, with the cluster found automatically (TPU,
     # Slurm, Open MPI) or, when coordinator_address is set, these explicit settings.
-    c.distributed = ConfigDict(dict(enabled=False, coordinator_address="", num_processes=0, process_id=-1))
+    c.distributed = ConfigDict(dict(DISTRIBUTED_DEFAULTS))
     c.batch_size = 3  # global micro-batch: MSLS queries (each with its positives and negatives) or GSV places
     c.grad_accumulation = 1  # micro-batches per optimiser update
     c.max_steps = 0  # stop after this many micro-batches (0: run every stage to the end)
@@ -126,15 +127,12 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
             _fail(f"stages[{i}]", f"needs name, epochs > 0 and a non-empty trainable list, got {dict(stage)}")
     if config.mining.cached and d.kind != "msls":
         _fail("mining.cached", "cached hard-negative mining is for MSLS sequences only")
-    if config.mining.cached and config.mining.batch_size % data_devices:
-        _fail("mining.batch_size", f"{config.mining.batch_size} is not divisible by the {data_devices} devices "
-                                   "of the data axis")
+    for section in ("mining", "validation"):  # padded to the data devices, so any positive size works
+        if config[section].batch_size < 1:
+            _fail(f"{section}.batch_size", f"must be >= 1, got {config[section].batch_size}")
     v = config.validation
-    if v.dataset and jax.process_count() > 1:
-        _fail("validation.dataset", "validation during training runs in a single process; evaluate the exported "
-                                    "model with eval.py instead, or leave it empty")
-    if v.dataset and v.dataset not in DATASET_FOLDERS:
-        _fail("validation.dataset", f"unknown dataset {v.dataset!r}; choose from {sorted(DATASET_FOLDERS)}")
+    if v.dataset and v.dataset not in DATASETS:
+        _fail("validation.dataset", f"unknown dataset {v.dataset!r}; choose from {sorted(DATASETS)}")
     check_paths(config)
 
 
@@ -154,9 +152,9 @@ def check_paths(config: ConfigDict) -> None:
             _fail(f"init.{key}", f"{path} does not exist")
     v = config.validation
     if v.dataset:
-        root = Path(v.data_root) / DATASET_FOLDERS[v.dataset]
+        root = dataset_folder(v.dataset, v.data_root)
         if not v.data_root or not root.is_dir():
-            _fail("validation.data_root", f"{v.dataset} is read from <data_root>/{DATASET_FOLDERS[v.dataset]}, "
+            _fail("validation.data_root", f"{v.dataset} is read from <data_root>/{DATASETS[v.dataset].folder}, "
                                           f"which does not exist (data_root={v.data_root!r})")
 
 

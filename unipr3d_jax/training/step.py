@@ -1,5 +1,6 @@
 """The train step: a pure function of (state, batch) compiled once, with the batch split over the mesh's "data"
-axis and, optionally, the larger weights split over its "model" axis (XLA inserts the gradient reductions).
+axis and, optionally, the larger weights split over its "model" axis (`unipr3d_jax.sharding`; XLA inserts the
+gradient reductions).
 
 A micro-batch whose loss or gradients are not finite changes nothing but the step count and the RNG: it is
 counted in `bad_streak` (consecutive) and `skipped` (total), and the loop decides when to stop.
@@ -13,14 +14,12 @@ from collections.abc import Callable
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 from unipr3d_jax.losses import mined_multi_similarity_loss, semi_hard_triplet_loss
+from unipr3d_jax.sharding import batch_sharding, replicated, tree_sharding
 from unipr3d_jax.training.optimizer import merge_variables, split_variables
 
-DATA, MODEL = "data", "model"
 LOSSES = ("semi_hard_triplet", "multi_similarity")
 
 
@@ -32,48 +31,6 @@ class TrainState:
     rng: jax.Array  # raw uint32 key; a fresh dropout key is split off every step
     bad_streak: jax.Array  # consecutive non-finite micro-batches
     skipped: jax.Array  # all non-finite micro-batches so far
-
-
-def make_mesh(model_axis: int = 1, devices=None) -> jax.sharding.Mesh:
-    """A (data, model) mesh over all devices; `model_axis` devices share each copy of the parameters."""
-    devices = jax.devices() if devices is None else devices
-    if model_axis < 1 or len(devices) % model_axis:
-        raise ValueError(f"mesh.model={model_axis} must divide the {len(devices)} devices")
-    return jax.make_mesh((len(devices) // model_axis, model_axis), (DATA, MODEL),
-                         axis_types=(AxisType.Auto, AxisType.Auto), devices=devices)
-
-
-def leaf_sharding(mesh, shape) -> NamedSharding:
-    """Weights with 2+ dimensions are split over "model" along their largest divisible dimension; the rest (and
-    everything when the model axis has one device) is replicated. A rule of shape alone, so parameters and
-    their optimiser moments always agree."""
-    size = mesh.shape[MODEL]
-    spec = [None] * len(shape)
-    if size > 1 and len(shape) >= 2:
-        for dim in sorted(range(len(shape)), key=lambda d: -shape[d]):
-            if shape[dim] % size == 0:
-                spec[dim] = MODEL
-                break
-    return NamedSharding(mesh, PartitionSpec(*spec))
-
-
-def state_sharding(mesh, state):
-    return jax.tree.map(lambda x: leaf_sharding(mesh, np.shape(x)), state)
-
-
-def place(mesh, state):
-    """The state on the mesh, laid out by `state_sharding`."""
-    return jax.device_put(state, state_sharding(mesh, state))
-
-
-def batch_sharding(mesh) -> NamedSharding:
-    return NamedSharding(mesh, PartitionSpec(DATA))
-
-
-def global_batch(mesh, local: dict) -> dict:
-    """This process's rows of a batch to global arrays split over the data axis (one process: the whole batch)."""
-    sharding = batch_sharding(mesh)
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
 
 
 def loss_function(config, num_positives: int) -> Callable:
@@ -130,14 +87,13 @@ def train_step(state: TrainState, batch: dict, *, model, loss_fn, optimizer, pat
 
 def compile_train_step(mesh, state: TrainState, **static) -> Callable:
     """`train_step` under jit with the state's sharding kept across steps and its buffers donated."""
-    shardings = state_sharding(mesh, state)
-    replicated = NamedSharding(mesh, PartitionSpec())
+    shardings = tree_sharding(mesh, state)
     return jax.jit(functools.partial(train_step, **static), in_shardings=(shardings, batch_sharding(mesh)),
-                   out_shardings=(shardings, replicated), donate_argnums=0)
+                   out_shardings=(shardings, replicated(mesh)), donate_argnums=0)
 
 
 def new_state(variables: dict, optimizer, paths, seed: int) -> TrainState:
-    """The step-0 state (pure: put it on the mesh with `place`)."""
+    """The step-0 state (pure: put it on the mesh with `sharding.put_on_mesh`)."""
     trainable, _ = split_variables(variables, paths)
     return TrainState(step=jnp.zeros((), jnp.int32), variables=variables, opt_state=optimizer.init(trainable),
                       rng=jax.random.PRNGKey(seed), bad_streak=jnp.zeros((), jnp.int32),

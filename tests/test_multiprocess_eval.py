@@ -1,0 +1,66 @@
+"""eval.py on two JAX processes (one CPU device each, connected through jax.distributed and gloo) gives the same
+results.json recall and predictions, bit for bit, as one process with two devices: on sequences of 5, so the
+frame cache runs with each process loading its share of every chunk."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from unipr3d_jax.convert import main as convert_main
+from unipr3d_jax.data.synthetic import write_msls
+
+REPO = Path(__file__).parent.parent
+SIZE = (42, 56)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _eval(checkpoint: Path, data: Path, workdir: Path, *extra: str) -> list[str]:
+    return [sys.executable, "eval.py", "--config", "configs/eval.py:msls_val_seq", f"--config.checkpoint={checkpoint}",
+            f"--config.data_root={data}", f"--config.workdir={workdir}", f"--config.image_size={SIZE}",
+            "--config.batch_size=3", "--config.top_k=6", "--config.ks=(1, 5)", *extra]
+
+
+def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir):
+    checkpoint = tmp_path / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
+    write_msls(tmp_path / "data" / "msls", cities=("cph", "sf"), frames=10, spacing=6.0, sequence_length=10,
+               size_hw=SIZE)
+    one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
+                           JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
+    address = f"localhost:{_free_port()}"
+    hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", tmp_path / "two_processes",
+                                    "--config.distributed.enabled=True",
+                                    f"--config.distributed.coordinator_address={address}",
+                                    "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}"),
+                              cwd=REPO, env=one_device_each, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    two_devices = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    single = subprocess.run(_eval(checkpoint, tmp_path / "data", tmp_path / "one_process"), cwd=REPO, env=two_devices,
+                            capture_output=True, text=True, timeout=600, check=False)
+    outputs = [h.communicate(timeout=600) for h in hosts]
+    for host, (_, err) in zip(hosts, outputs):
+        assert host.returncode == 0, "\n\n".join(e[-2500:] for _, e in outputs)
+    assert single.returncode == 0, single.stderr[-3000:]
+    assert "msls_val_seq" in outputs[0][0] and "R@1" not in outputs[1][0]  # process 0 alone reports
+
+    results = [json.loads((tmp_path / name / "results.json").read_text())["msls_val_seq"]
+               for name in ("two_processes", "one_process")]
+    for key in ("R@1", "R@5", "num_queries", "num_database", "dino_frames"):
+        assert results[0][key] == results[1][key], key
+    assert results[0]["dino_frames"] < 5 * (results[0]["num_queries"] + results[0]["num_database"])
+    predictions = [np.load(tmp_path / name / "msls_val_seq_predictions.npz")["predictions"]
+                   for name in ("two_processes", "one_process")]
+    np.testing.assert_array_equal(*predictions)
+    databases = [np.load(tmp_path / name / "msls_val_seq_database.npy") for name in ("two_processes", "one_process")]
+    np.testing.assert_array_equal(*databases)
+    assert not (tmp_path / "two_processes" / "results.json.partial").exists()

@@ -1,0 +1,99 @@
+"""Devices and hosts: the (data, model) mesh every computation runs on, how parameters and batches are laid out on
+it, and joining several processes into one JAX job.
+
+Batches are split over the "data" axis; weights with two or more dimensions are split over the "model" axis (when it
+has more than one device) and replicated otherwise. With several processes each one provides only the rows of a
+global batch that its own devices hold.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+DATA, MODEL = "data", "model"
+# A config's `distributed` section (train.py and eval.py): see `initialize_distributed`.
+DISTRIBUTED_DEFAULTS = dict(enabled=False, coordinator_address="", num_processes=0, process_id=-1)
+
+
+def make_mesh(model_axis: int = 1, devices=None) -> jax.sharding.Mesh:
+    """A (data, model) mesh over all devices; `model_axis` devices share each copy of the parameters."""
+    devices = jax.devices() if devices is None else devices
+    if model_axis < 1 or len(devices) % model_axis:
+        raise ValueError(f"mesh.model={model_axis} must divide the {len(devices)} devices")
+    return jax.make_mesh((len(devices) // model_axis, model_axis), (DATA, MODEL),
+                         axis_types=(AxisType.Auto, AxisType.Auto), devices=devices)
+
+
+def leaf_sharding(mesh, shape) -> NamedSharding:
+    """Weights with 2+ dimensions are split over "model" along their largest divisible dimension; the rest (and
+    everything when the model axis has one device) is replicated. A rule of shape alone, so parameters and
+    their optimiser moments always agree."""
+    size = mesh.shape[MODEL]
+    spec = [None] * len(shape)
+    if size > 1 and len(shape) >= 2:
+        for dim in sorted(range(len(shape)), key=lambda d: -shape[d]):
+            if shape[dim] % size == 0:
+                spec[dim] = MODEL
+                break
+    return NamedSharding(mesh, PartitionSpec(*spec))
+
+
+def tree_sharding(mesh, tree):
+    """`leaf_sharding` for every leaf of a pytree (variables, a train state)."""
+    return jax.tree.map(lambda x: leaf_sharding(mesh, np.shape(x)), tree)
+
+
+def put_on_mesh(mesh, tree):
+    """The pytree on the mesh, laid out by `tree_sharding` (a no-op for leaves already laid out so). With several
+    processes, a leaf that each process holds whole (loaded or computed alike in every process) becomes a global
+    array from this process's copy, since JAX does not move data between hosts."""
+
+    def put(leaf, sharding):
+        if jax.process_count() == 1 or (isinstance(leaf, jax.Array) and not leaf.is_fully_addressable):
+            return jax.device_put(leaf, sharding)
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(put, tree, tree_sharding(mesh, tree))
+
+
+def batch_sharding(mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec(DATA))
+
+
+def replicated(mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def data_axis_size(mesh) -> int:
+    return mesh.shape[DATA]
+
+
+def process_rows(mesh, global_rows: int) -> slice:
+    """The rows of a (global_rows, ...) batch split over the data axis that this process's devices hold (all of
+    them with one process); `global_rows` must be divisible by the data axis."""
+    indices = batch_sharding(mesh).addressable_devices_indices_map((global_rows,))
+    starts = [index[0].start or 0 for index in indices.values()]
+    stops = [global_rows if index[0].stop is None else index[0].stop for index in indices.values()]
+    return slice(min(starts), max(stops))
+
+
+def global_batch(mesh, local: dict) -> dict:
+    """This process's rows of a batch to global arrays split over the data axis (one process: the whole batch)."""
+    sharding = batch_sharding(mesh)
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
+
+
+def initialize_distributed(settings) -> None:
+    """`jax.distributed.initialize()` for a config's `distributed` section (training and evaluation share it):
+    nothing unless enabled; the cluster found automatically (TPU, Slurm, Open MPI), or the explicit coordinator
+    address, process count and id when an address is given."""
+    if not settings.enabled:
+        return
+    explicit = {}
+    if settings.coordinator_address:
+        explicit = dict(coordinator_address=settings.coordinator_address, num_processes=settings.num_processes,
+                        process_id=settings.process_id)
+    jax.distributed.initialize(**explicit)
