@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--resolution", default="392x518", help="HxW, multiples of 14")
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--batch", type=int, default=1)
-    parser.add_argument("--attention", choices=["default", "xla", "cudnn"], default="default")
+    parser.add_argument("--attention", choices=["default", "xla", "cudnn", "blockwise", "splash"], default="default")
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
     parser.add_argument("--scan", action="store_true", help="the layer pairs as one scanned block")
     parser.add_argument("--compile-only", action="store_true",

@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--lora-rank", type=int, default=8)
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
-    parser.add_argument("--attention", choices=["default", "xla", "cudnn"], default="default")
+    parser.add_argument("--attention", choices=["default", "xla", "cudnn", "blockwise", "splash"], default="default")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--name", help="JSON name under benchmarks/results (default from the settings)")
     args = parser.parse_args()

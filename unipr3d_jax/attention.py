@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -12,12 +14,135 @@ def dot_product_attention(q, k, v, mask=None, implementation: str | None = None)
     q, k, v are (batch, tokens, heads, head_dim): the layout `jax.nn.dot_product_attention` expects. A
     (batch, heads, tokens, head_dim) array passed here would attend across heads without any error, so the
     rank and the head axis are checked. `mask` is boolean, broadcastable to (batch, heads, q_tokens, k_tokens),
-    True where attention is allowed. `implementation` is None (JAX chooses), "xla" or "cudnn".
+    True where attention is allowed. `implementation` is "xla", "cudnn", "blockwise" (`blockwise_attention`),
+    "splash" (`splash_attention`, TPU) or None: blockwise on CPU, where it is about 3x faster than XLA's attention
+    at VGGT-1B's sizes and never holds a (tokens, tokens) score matrix, and JAX's choice elsewhere.
     """
     if q.ndim != 4 or k.shape != v.shape or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
         raise ValueError(f"attention expects q, k, v as (batch, tokens, heads, head_dim) with matching batch, heads "
                          f"and head_dim; got q {q.shape}, k {k.shape}, v {v.shape}")
+    if implementation == "blockwise" or (implementation is None and jax.default_backend() == "cpu"):
+        return blockwise_attention(q, k, v, mask)
+    if implementation == "splash":
+        return splash_attention(q, k, v, mask)
     return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
+
+
+# Chosen by measurement (benchmarks/README.md, "Attention"): per head, blocks of up to 2048 queries x 2048 keys ran
+# as fast as any other size tried at VGGT-1B's 1,041 and 5,205 tokens on CPU.
+QUERY_BLOCK, KEY_BLOCK = 2048, 2048
+# Below this many scores (heads x queries x keys) XLA's own attention is as fast and compiles faster.
+BLOCKWISE_MIN_SCORES = 2 ** 20
+
+
+def blockwise_attention(q, k, v, mask=None, query_block: int = QUERY_BLOCK, key_block: int = KEY_BLOCK):
+    """Exact attention computed per head and block: queries up to `query_block` at a time, each block with an
+    online softmax over the keys up to `key_block` at a time (running maximum, normaliser and weighted sum), so no
+    more than (query_block, key_block) scores of one head exist at once and every matmul is a plain 2-D one. Blocks
+    split the tokens evenly (padding at most a few rows); each query block is rematerialised in the backward pass.
+    Shapes and `mask` as in `dot_product_attention`; small inputs take XLA's path. Masked keys get the lowest float,
+    as in XLA's attention (a query with no allowed key averages them all)."""
+    batch, tq, heads, dim = q.shape
+    tk = k.shape[1]
+    if heads * tq * tk <= BLOCKWISE_MIN_SCORES:
+        return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla")
+    nq, nk = -(-tq // query_block), -(-tk // key_block)
+    query_block, key_block = -(-tq // nq), -(-tk // nk)
+    # The scale goes on the queries, not on every score (a tenth faster on CPU at VGGT-1B's sizes).
+    q_blocks = _per_head_blocks(q * jnp.asarray(1.0 / math.sqrt(dim), q.dtype), query_block, nq)
+    k_blocks, v_blocks = _per_head_blocks(k, key_block, nk), _per_head_blocks(v, key_block, nk)
+    allowed = _per_head_mask(mask, batch, heads, tq, tk, nq * query_block, nk * key_block)
+
+    def key_block_step(q_block, carry, xs):
+        best, total, weighted = carry
+        k_block, v_block, keep = xs
+        scores = jnp.matmul(q_block, k_block.T, preferred_element_type=jnp.float32)
+        if keep is not None:
+            scores = jnp.where(keep, scores, jnp.finfo(jnp.float32).min)
+        new_best = jnp.maximum(best, scores.max(axis=-1))
+        weights = jnp.exp(scores - new_best[:, None])
+        rescale = jnp.exp(best - new_best)
+        values = jnp.matmul(weights.astype(v_block.dtype), v_block, preferred_element_type=jnp.float32)
+        return new_best, total * rescale + weights.sum(axis=-1), weighted * rescale[:, None] + values
+
+    def one_head(args):
+        q_head, k_head, v_head, mask_head = args  # mask_head: None or (1 or padded queries, padded keys)
+
+        @jax.checkpoint
+        def query_rows(xs):
+            q_block, start = xs
+            keep = None
+            if mask_head is not None:
+                rows = mask_head if mask_head.shape[0] == 1 else jax.lax.dynamic_slice_in_dim(mask_head, start,
+                                                                                              query_block)
+                keep = rows.reshape(rows.shape[0], nk, key_block).swapaxes(0, 1)
+            carry = (jnp.full((query_block,), -jnp.inf), jnp.zeros((query_block,)), jnp.zeros((query_block, dim)))
+            carry, _ = jax.lax.scan(lambda c, x: (key_block_step(q_block, c, x), None), carry,
+                                    (k_head, v_head, keep))
+            return (carry[2] / carry[1][:, None]).astype(q.dtype)
+
+        return jax.lax.map(query_rows, (q_head, jnp.arange(nq) * query_block))
+
+    out = jax.lax.map(one_head, (q_blocks, k_blocks, v_blocks, allowed))
+    out = out.reshape(batch, heads, nq * query_block, dim)[:, :, :tq]
+    return jnp.swapaxes(out, 1, 2)
+
+
+def _per_head_blocks(x, size: int, count: int):
+    """(batch, tokens, heads, dim) to (batch * heads, count, size, dim), zero-padded at the end."""
+    batch, tokens, heads, dim = x.shape
+    x = jnp.swapaxes(x, 1, 2).reshape(batch * heads, tokens, dim)
+    return jnp.pad(x, ((0, 0), (0, count * size - tokens), (0, 0))).reshape(batch * heads, count, size, dim)
+
+
+def _per_head_mask(mask, batch: int, heads: int, tq: int, tk: int, padded_queries: int, padded_keys: int):
+    """The mask as (batch * heads, 1 or padded_queries, padded_keys) with the padding keys masked; None when
+    nothing is masked."""
+    if mask is None and padded_keys == tk:
+        return None
+    if mask is None:
+        mask = jnp.ones((1, 1, 1, tk), jnp.bool_)
+    mask = jnp.asarray(mask, jnp.bool_)
+    mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+    rows = tq if mask.shape[2] > 1 else 1
+    mask = jnp.broadcast_to(mask, (batch, heads, rows, tk)).reshape(batch * heads, rows, tk)
+    return jnp.pad(mask, ((0, 0), (0, padded_queries - tq if rows > 1 else 0), (0, padded_keys - tk)))
+
+
+SPLASH_TILE = 128  # the token tile of the splash kernel's default block sizes
+
+
+def splash_attention(q, k, v, mask=None, interpret: bool = False):
+    """Pallas splash attention (jax.experimental.pallas.ops.tpu), the TPU kernel, with the layout and masks of
+    `dot_product_attention`. Tokens are padded to a multiple of 128; padding keys, and keys a (batch, 1, 1, keys)
+    mask leaves out (the frame mask's form), go to a segment of their own that no query attends to. Masks with a
+    query or head axis are refused. `interpret=True` runs the kernel in Pallas's interpreter (any backend; slow)."""
+    from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as kernels
+    from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as masks
+
+    batch, tokens, heads, dim = q.shape
+    if k.shape[1] != tokens:
+        raise ValueError(f"splash attention here is self-attention: {tokens} queries but {k.shape[1]} keys")
+    padded = -(-tokens // SPLASH_TILE) * SPLASH_TILE
+    keys = jnp.ones((batch, tokens), jnp.bool_)
+    if mask is not None:
+        mask = jnp.asarray(mask, jnp.bool_)
+        mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+        if mask.shape[1:3] != (1, 1):
+            raise ValueError(f"splash attention takes key masks (batch, 1, 1, keys) only, got a mask of shape "
+                             f"{mask.shape}; use attention_implementation='blockwise' or 'xla'")
+        keys = jnp.broadcast_to(mask[:, 0, 0], (batch, tokens))
+    keys = jnp.pad(keys, ((0, 0), (0, padded - tokens)))
+    segments = kernels.SegmentIds(q=jnp.zeros((batch, padded), jnp.int32), kv=(~keys).astype(jnp.int32))
+    kernel = kernels.make_splash_mha(masks.MultiHeadMask([masks.FullMask((padded, padded))] * heads),
+                                     head_shards=1, q_seq_shards=1, interpret=interpret)
+
+    def head_major(x, scale=1.0):  # (batch, heads, padded, dim); the kernel does not scale the scores itself
+        return jnp.pad(jnp.swapaxes(x * jnp.asarray(scale, x.dtype), 1, 2),
+                       ((0, 0), (0, 0), (0, padded - tokens), (0, 0)))
+
+    out = jax.vmap(kernel)(head_major(q, 1.0 / math.sqrt(dim)), head_major(k), head_major(v), segment_ids=segments)
+    return jnp.swapaxes(out[:, :, :tokens], 1, 2)
 
 
 def rope_2d(x, positions, frequency: float = 100.0):

@@ -8,7 +8,7 @@ from typing import Any
 
 from unipr3d_jax.lora import LoRASettings
 
-ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn")
+ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn", "blockwise", "splash")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 # Rematerialisation of each aggregator block in the backward pass: what the forward keeps (jax.checkpoint policies).
 REMAT_POLICIES = ("none", "full", "dots")
@@ -51,7 +51,9 @@ class BackboneConfig:
     patch_size: int = 14
     pos_embed_grid: int = 37  # DINOv2's learned position grid is pos_embed_grid x pos_embed_grid
     rope_frequency: float = 100.0
-    attention_implementation: str | None = None  # None lets JAX choose; "xla" or "cudnn" force one
+    # None: blockwise on CPU, JAX's choice elsewhere; "xla", "cudnn", "blockwise" or "splash" (TPU) force one
+    # (attention.py)
+    attention_implementation: str | None = None
     # Adapters on qkv, proj, fc1 and fc2 of every aggregator block (never DINOv2); rank 0 means none.
     lora_rank: int = 0
     lora_alpha: float = 16.0
