@@ -71,10 +71,11 @@ def compile_only(config, shape, args) -> None:
     compiled = lowered.compile()
     memory = compiled.memory_analysis()
     row = {"size": args.size, "resolution": args.resolution, "frames": args.frames, "batch": args.batch,
-           "dtype": args.dtype, "scan": args.scan, "compile_s": time.perf_counter() - start,
+           "dtype": args.dtype, "attention": args.attention, "scan": args.scan, "compile_s": time.perf_counter() - start,
            "hlo_MB": len(lowered.as_text()) / 2**20,
            "temp_GiB": memory.temp_size_in_bytes / 2**30 if memory is not None else None}
-    report(f"backbone_compile_{args.size}_{args.resolution}_s{args.frames}_{args.dtype}"
+    attention = "" if args.attention == "default" else f"_{args.attention}"  # default: the earlier files' names
+    report(f"backbone_compile_{args.size}_{args.resolution}_s{args.frames}_{args.dtype}{attention}"
            + ("_scan" if args.scan else ""), [row], list(row))
 
 
