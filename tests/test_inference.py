@@ -73,8 +73,10 @@ def test_windows_encode_each_frame_once_and_equal_the_plain_path(model_and_varia
     eight = Describer(model, variables, batch_size=4)
     ours = eight(items, frames)
     assert eight.stats["dino_frames"] == 21 and sorted(set(frames.loaded)) == keys
-    plain = Describer(model, variables, make_mesh(1, jax.devices()[:1]), batch_size=4)(items, frames,
-                                                                                         reuse_frames=False)
+    one = Describer(model, variables, make_mesh(1, jax.devices()[:1]), batch_size=4)
+    np.testing.assert_allclose(ours, one(items, frames), atol=1e-6, rtol=0)  # the frame cache on one device
+    plain = one(items, frames, reuse_frames=False)
+    np.testing.assert_allclose(eight(items, frames, reuse_frames=False), plain, atol=1e-6, rtol=0)  # sequences
     np.testing.assert_allclose(ours, plain, atol=2e-6, rtol=0)
     np.testing.assert_allclose(ours, _direct(model, variables, frames, items), atol=2e-6, rtol=0)
     # Any order gives the same descriptors (frames are then encoded again when they have left the cache).
