@@ -4,24 +4,18 @@ frame cache runs with each process loading its share of every chunk."""
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from fakes.network import free_port
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import write_msls
 
 REPO = Path(__file__).parent.parent
 SIZE = (42, 56)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        return s.getsockname()[1]
 
 
 def _eval(checkpoint: Path, data: Path, workdir: Path, *extra: str) -> list[str]:
@@ -37,7 +31,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
                size_hw=SIZE)
     one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
                            JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
-    address = f"localhost:{_free_port()}"
+    address = f"localhost:{free_port()}"
     hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", tmp_path / "two_processes",
                                     "--config.distributed.enabled=True",
                                     f"--config.distributed.coordinator_address={address}",

@@ -1,7 +1,8 @@
-"""Manual check (about 2 minutes, not part of the suite): two JAX processes on this machine, one CPU device each,
-connected through jax.distributed (gloo), train the tiny recipe with cached mining and validation on msls_val_seq
-(every process describes its share); the losses, the validation recalls and the exported parameters must equal those
-of one process with two devices. (tests/test_multiprocess_eval.py checks eval.py the same way, in the suite.)
+"""Two hosts on one machine (about 90 s; the suite runs it through tests/test_multiprocess_training.py): two JAX
+processes, one CPU device each, connected through jax.distributed (gloo), train the tiny recipe with cached mining
+and validation on msls_val_seq (every process describes its share); the losses, the validation recalls and the
+exported parameters must equal those of one process with two devices. (tests/test_multiprocess_eval.py checks
+eval.py the same way.)
 
     .venv/bin/python tests/manual/two_hosts.py SCRATCH_DIR
 """
@@ -16,6 +17,8 @@ import numpy as np
 from flax import traverse_util
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))
+from fakes.network import free_port  # noqa: E402
 
 
 def _command(root: Path, workdir: Path, *extra: str) -> list[str]:
@@ -38,8 +41,9 @@ def main(out: Path) -> int:
                    size_hw=(56, 70))
     one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
                            JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
+    address = f"localhost:{free_port()}"  # one coordinator for both processes
     hosts = [subprocess.Popen(_command(root, out / "two_processes", "--config.distributed.enabled=True",
-                                       "--config.distributed.coordinator_address=localhost:12355",
+                                       f"--config.distributed.coordinator_address={address}",
                                        "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}"),
                               env=one_device_each) for i in range(2)]
     if any(h.wait() for h in hosts):
