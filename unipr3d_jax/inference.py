@@ -34,7 +34,7 @@ from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, pro
                                   replicated)
 
 # keys -> float32 (len(keys), H, W, 3) in [0, 1], e.g. unipr3d_jax.data.pipelines.LoadFrames(root, size_hw)
-LoadFrames = Callable[[Sequence[str]], np.ndarray]
+FrameLoader = Callable[[Sequence[str]], np.ndarray]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,7 +110,7 @@ def _padded(keys: Sequence, size: int) -> list:
     return list(keys) + [keys[-1]] * (size - len(keys))
 
 
-def load_batch(batch: Batch, items, load: LoadFrames, batch_size: int, rows: slice) -> dict:
+def load_batch(batch: Batch, items, load: FrameLoader, batch_size: int, rows: slice) -> dict:
     """This process's share of a batch: images (rows, L, H, W, 3) of its items, or, for a cached batch, the frames
     (rows, H, W, 3) of every chunk."""
     if isinstance(batch, CachedBatch):
@@ -119,7 +119,7 @@ def load_batch(batch: Batch, items, load: LoadFrames, batch_size: int, rows: sli
     return {"images": np.stack([load(item) for item in mine])}
 
 
-def loaded_batches(plan: Sequence[Batch], items, load: LoadFrames, batch_size: int,
+def loaded_batches(plan: Sequence[Batch], items, load: FrameLoader, batch_size: int,
                    rows: slice = slice(None)) -> grain.MapDataset:
     """The plan's batches as `load_batch` gives them, as a grain dataset (read ahead by threads, or decoded by
     worker processes through `to_iterator(..., workers=N)`)."""
@@ -167,7 +167,7 @@ class Describer:
         self.programs = compiled_programs(model, self.mesh)
         self.stats: dict = {}
 
-    def __call__(self, items: Sequence[Sequence[str]], load: LoadFrames, *, desc: str = "describe",
+    def __call__(self, items: Sequence[Sequence[str]], load: FrameLoader, *, desc: str = "describe",
                  store_path: str | Path | None = None, store_dtype=np.float32,
                  reuse_frames: bool | None = None) -> np.ndarray | None:
         """Descriptors of `items` in order. With `store_path` they go to a memory-mapped `.npy` file that process

@@ -19,7 +19,7 @@ import numpy as np
 from unipr3d_jax.data.augment import rand_augment
 from unipr3d_jax.data.decode import load_rgb, to_unit_float
 from unipr3d_jax.data.msls import SequenceTrainingSet
-from unipr3d_jax.data.records import DatasetError, PlaceSet
+from unipr3d_jax.data.records import DatasetError
 
 
 @dataclasses.dataclass(frozen=True)
