@@ -20,6 +20,7 @@ from ml_collections import config_flags
 
 from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
 from unipr3d_jax.evaluation import evaluate_places, format_table, save_results, score, write_challenge_submission
+from unipr3d_jax.inference import Describer
 from unipr3d_jax.sharding import initialize_distributed
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/eval.py", "evaluation settings")
@@ -39,7 +40,6 @@ def _describer(config):
         raise ValueError("set --config.checkpoint (a converted directory or a reference checkpoint), or "
                          "--config.descriptors")
     from unipr3d_jax import load_unipr3d
-    from unipr3d_jax.inference import Describer
 
     model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
                                     compute_dtype=config.compute_dtype or None)

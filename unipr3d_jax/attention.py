@@ -100,13 +100,16 @@ def _per_head_mask(mask, batch: int, heads: int, tq: int, tk: int, padded_querie
     nothing is masked."""
     if mask is None and padded_keys == tk:
         return None
-    if mask is None:
-        mask = jnp.ones((1, 1, 1, tk), jnp.bool_)
-    mask = jnp.asarray(mask, jnp.bool_)
-    mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+    mask = _four_dimensional(jnp.ones((tk,), jnp.bool_) if mask is None else mask)
     rows = tq if mask.shape[2] > 1 else 1
     mask = jnp.broadcast_to(mask, (batch, heads, rows, tk)).reshape(batch * heads, rows, tk)
     return jnp.pad(mask, ((0, 0), (0, padded_queries - tq if rows > 1 else 0), (0, padded_keys - tk)))
+
+
+def _four_dimensional(mask):
+    """A boolean mask broadcastable to (batch, heads, queries, keys), with its leading axes made explicit."""
+    mask = jnp.asarray(mask, jnp.bool_)
+    return mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
 
 
 SPLASH_TILE = 128  # the token tile of the splash kernel's default block sizes
@@ -126,8 +129,7 @@ def splash_attention(q, k, v, mask=None, interpret: bool = False):
     padded = -(-tokens // SPLASH_TILE) * SPLASH_TILE
     keys = jnp.ones((batch, tokens), jnp.bool_)
     if mask is not None:
-        mask = jnp.asarray(mask, jnp.bool_)
-        mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+        mask = _four_dimensional(mask)
         if mask.shape[1:3] != (1, 1):
             raise ValueError(f"splash attention takes key masks (batch, 1, 1, keys) only, got a mask of shape "
                              f"{mask.shape}; use attention_implementation='blockwise' or 'xla'")

@@ -130,9 +130,11 @@ def loaded_batches(plan: Sequence[Batch], items, load: FrameLoader, batch_size: 
 @functools.lru_cache(maxsize=8)
 def compiled_programs(model, mesh) -> dict:
     """The jitted steps of one model on one mesh, shared by every pass and caller:
-    forward(variables, images) -> descriptors; encode_into(variables, cache, frames, slots) -> cache with the
-    frames' DINOv2 outputs in those slots (donated); from_cache(variables, cache, rows, size_hw) -> descriptors of
-    the windows whose frames sit in those rows of slots."""
+    - forward(variables, images) -> descriptors;
+    - empty_cache(variables, frames, capacity) -> room for the DINOv2 outputs of `capacity` frames like these and a
+      spare slot that padding overwrites, replicated;
+    - encode_into(variables, cache, frames, slots) -> the cache (donated) with the frames' outputs in those slots;
+    - from_cache(variables, cache, rows, size_hw) -> descriptors of the windows whose frames sit in those slots."""
     by_batch, everywhere = batch_sharding(mesh), replicated(mesh)
 
     def encode_into(variables, cache, frames, slots):
@@ -144,7 +146,12 @@ def compiled_programs(model, mesh) -> dict:
         shape_only = jnp.zeros(rows.shape + tuple(size_hw) + (3,), jnp.float32)  # the backbone reads its shape
         return model.apply(variables, shape_only, dino=dino)
 
+    def empty_cache(variables, frames, capacity):
+        tokens = jax.eval_shape(lambda: encode_frames(model.config.backbone, variables, frames[:1]))
+        return jax.tree.map(lambda t: jnp.zeros((capacity + 1,) + t.shape[1:], t.dtype), tokens)
+
     return {"forward": jax.jit(model.apply, out_shardings=by_batch),
+            "empty_cache": jax.jit(empty_cache, static_argnums=2, out_shardings=everywhere),
             "encode_into": jax.jit(encode_into, out_shardings=everywhere, donate_argnums=1),
             "from_cache": jax.jit(from_cache, static_argnums=3, out_shardings=by_batch)}
 
@@ -198,10 +205,11 @@ class Describer:
         if not isinstance(batch, CachedBatch):
             return self.programs["forward"](self.variables, self._split(loaded["images"])), cache
         for (_, slots), frames in zip(batch.chunks, loaded["chunks"]):
+            frames = self._split(frames)
             if cache is None:
-                cache = self._empty_cache(frames.shape[1:], self.batch_size * length)
-            tokens = self.programs["encode_into"](self.variables, cache.tokens, self._split(frames),
-                                                  self._split_whole(slots))
+                cache = FrameCache(self.programs["empty_cache"](self.variables, frames, self.batch_size * length),
+                                   tuple(frames.shape[1:3]))
+            tokens = self.programs["encode_into"](self.variables, cache.tokens, frames, self._split_whole(slots))
             cache = cache._replace(tokens=tokens)
         rows = self._split_whole(batch.rows)
         return self.programs["from_cache"](self.variables, cache.tokens, rows, cache.size_hw), cache
@@ -213,14 +221,6 @@ class Describer:
     def _split_whole(self, array) -> jax.Array:
         """An array every process holds whole (plan bookkeeping) as a global array split over the data axis."""
         return self._split(np.asarray(array)[process_rows(self.mesh, len(array))])
-
-    def _empty_cache(self, frame_shape, capacity: int) -> FrameCache:
-        """Room for the DINOv2 outputs of `capacity` frames and a spare slot that padding overwrites, replicated."""
-        tokens = jax.eval_shape(lambda v, x: encode_frames(self.model.config.backbone, v, x), self.variables,
-                                jax.ShapeDtypeStruct((1,) + tuple(frame_shape), jnp.float32))
-        empty = jax.jit(lambda: jax.tree.map(lambda t: jnp.zeros((capacity + 1,) + t.shape[1:], t.dtype), tokens),
-                        out_shardings=replicated(self.mesh))()
-        return FrameCache(empty, tuple(frame_shape[:2]))
 
 
 def _checked(items, desc: str) -> tuple[list[tuple[str, ...]], int]:

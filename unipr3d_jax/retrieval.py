@@ -57,18 +57,22 @@ def _merge_chunk(queries, chunk, offset, best_distances, best_indices, k: int):
     return -negated, jnp.take_along_axis(all_indices, position, axis=1)
 
 
+def _checked_queries(queries, database, k: int) -> np.ndarray:
+    queries = np.asarray(queries, np.float32)
+    if len(database) < k:
+        raise ValueError(f"k={k} is larger than the database ({len(database)} descriptors)")
+    if queries.shape[1] != database.shape[1]:
+        raise ValueError(f"query dimension {queries.shape[1]} differs from the database's {database.shape[1]}")
+    return queries
+
+
 def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence | None = None):
     """(distances, indices), each (queries, k), nearest first: exact squared-L2 top-k of every query.
 
     `database` is any (N, D) array-like (numpy, a memory map, float16 or float32); it is read chunk by chunk.
     Queries are split over `devices` (default: all local devices), each device holding every chunk.
     """
-    queries = np.asarray(queries, np.float32)
-    num_database = len(database)
-    if num_database < k:
-        raise ValueError(f"k={k} is larger than the database ({num_database} descriptors)")
-    if queries.shape[1] != database.shape[1]:
-        raise ValueError(f"query dimension {queries.shape[1]} differs from the database's {database.shape[1]}")
+    queries = _checked_queries(queries, database, k)
     devices = list(devices) if devices is not None else jax.local_devices()
     pad = (-len(queries)) % len(devices)
     mesh = Mesh(np.asarray(devices), ("queries",))
@@ -92,12 +96,8 @@ def resident_search(queries, database, k: int, devices: Sequence | None = None, 
     and merged by one more top k, which keeps the earlier device among equal distances: ties go to the lower index.
     A float16 database stays float16 on the devices; each shard is widened to float32 as it is searched.
     """
-    queries = np.asarray(queries, np.float32)
+    queries = _checked_queries(queries, database, k)
     num_database, dim = database.shape
-    if num_database < k:
-        raise ValueError(f"k={k} is larger than the database ({num_database} descriptors)")
-    if queries.shape[1] != dim:
-        raise ValueError(f"query dimension {queries.shape[1]} differs from the database's {dim}")
     devices = list(devices) if devices is not None else jax.local_devices()
     mesh = Mesh(np.asarray(devices), ("database",))
     shard_rows = max(-(-num_database // len(devices)), k)
