@@ -143,7 +143,7 @@ def registry_rows() -> list[str]:
             f"{spec.positives} |" for name, spec in DATASETS.items()]
 
 
-def test_readme_dataset_table_is_the_registry():
-    readme = (REPO / "README.md").read_text()
+def test_documented_dataset_table_is_the_registry():
+    readme = (REPO / "docs" / "evaluation.md").read_text()
     table = readme[readme.index("| name | folder under `data_root` |"):].split("\n\n")[0].splitlines()[2:]
     assert table == registry_rows()

@@ -28,8 +28,8 @@ def dot_product_attention(q, k, v, mask=None, implementation: str | None = None)
     return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
 
 
-# Chosen by measurement (benchmarks/README.md, "Attention"): per head, blocks of up to 2048 queries x 2048 keys ran
-# as fast as any other size tried at VGGT-1B's 1,041 and 5,205 tokens on CPU.
+# Chosen by measurement (benchmarks/README.md, "VGGT-1B against the reference aggregator"): per head, blocks of up
+# to 2048 queries x 2048 keys ran as fast as any other size tried at VGGT-1B's 1,041 and 5,205 tokens on CPU.
 QUERY_BLOCK, KEY_BLOCK = 2048, 2048
 # Below this many scores (heads x queries x keys) XLA's own attention is as fast and compiles faster.
 BLOCKWISE_MIN_SCORES = 2 ** 20

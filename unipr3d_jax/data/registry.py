@@ -1,5 +1,6 @@
 """Every evaluation set by name: where it lives under the data root, which reader builds it, its positive rule, and
-whether its items are sequences. `eval.py`, the training settings (validation) and the README's table draw from here.
+whether its items are sequences. `eval.py`, the training settings (validation) and the table in docs/evaluation.md
+draw from here.
 
 The bundled SALAD lists make Nordland, SPED and MSLS val's queries available without images when descriptors are
 given.
@@ -19,7 +20,7 @@ from unipr3d_jax.data.records import PlaceSet
 class EvaluationSet:
     folder: str  # under the data root
     read: Callable[[Path, int], PlaceSet]  # (dataset folder, sequence length) -> PlaceSet
-    positives: str  # the ground-truth rule, as the README states it
+    positives: str  # the ground-truth rule, as docs/evaluation.md states it
     sequences: bool = False  # items are windows of `sequence_length` frames
 
 
