@@ -150,7 +150,7 @@ def backbone_rows(reference: Path, frame_counts: list[int], repeats: int, thread
     import torch
     from safetensors.torch import save_file
 
-    from unipr3d_jax.loading import load_backbone
+    from unipr3d_jax.weights import load_backbone
 
     sys.path.insert(0, str(reference))
     from vggt.models.aggregator import Aggregator

@@ -90,12 +90,12 @@ def test_attention_rejects_wrong_layout():
 def test_random_init_matches_config_and_converter_tree():
     from flax import traverse_util
 
-    from unipr3d_jax.convert import target_shapes
+    from unipr3d_jax.model import variable_shapes
 
     config = preset("tiny", depth=3)
     model, variables = init_backbone(config, jax.random.key(0))
     shapes = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables).items()}
-    assert shapes == target_shapes(config)
+    assert shapes == variable_shapes(config)
     assert shapes[("params", "frame_blocks_2", "mlp", "fc1", "kernel")] == (64, 256)
     out = jax.jit(model.apply)(variables, _images(1, 2))
     assert out["layers"].shape == (1, 1, 2, 5 + 6, 128)

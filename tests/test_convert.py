@@ -11,8 +11,9 @@ from flax import traverse_util
 from safetensors.numpy import load_file, save_file
 
 from unipr3d_jax import load_backbone, preset
-from unipr3d_jax.checkpoint_io import CheckpointError, open_checkpoint
-from unipr3d_jax.convert import ConversionError, convert_source, infer_config, main, plan_conversion
+from unipr3d_jax.convert import main
+from unipr3d_jax.weights.checkpoint_files import CheckpointError, open_checkpoint
+from unipr3d_jax.weights.torch_mapping import ConversionError, convert_source, infer_config, plan_conversion
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,7 @@ def test_converted_directory_matches_in_memory_conversion(converted, fixtures_di
 
 
 def test_report_and_config(converted, tiny_tensors):
-    report = json.loads((converted / "from_safetensors" / "conversion_report.json").read_text())
+    report = json.loads((converted / "from_safetensors" / "provenance.json").read_text())["converted_from"]
     assert report["mapped_tensors"] == len(tiny_tensors) - 1
     assert report["dropped_tensors"] == 1
     [(reason, dropped)] = report["dropped"].items()
@@ -140,7 +141,7 @@ def test_head_count_override_is_checked(fixtures_dir):
 
 
 def test_directory_rejects_size_overrides(converted):
-    with pytest.raises(ValueError, match="fixed by the converted weights"):
+    with pytest.raises(ValueError, match="fixed by the stored weights"):
         load_backbone(converted / "from_safetensors", depth=3)
 
 

@@ -40,5 +40,5 @@ def get_config():
     assert (workdir / "train" / "model").is_dir()
     steps = sorted(int(p.name) for p in (workdir / "train" / "checkpoints").iterdir() if p.name.isdigit())
     assert steps == [2, 3]
-    report = json.loads((workdir / "train" / "model" / "conversion_report.json").read_text())
+    report = json.loads((workdir / "train" / "model" / "provenance.json").read_text())
     assert report["step"] == 3

@@ -82,7 +82,7 @@ def three_pairs():
 
 def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
     from unipr3d_jax.backbone import VGGTBackbone
-    from unipr3d_jax.layer_stacking import stack_layers, unstack_layers
+    from unipr3d_jax.weights.layer_stacking import stack_layers, unstack_layers
 
     config, variables, images = three_pairs
     stacked = stack_layers(variables, 3)
@@ -105,7 +105,7 @@ def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
 
 
 def test_scanned_and_rematerialised_gradients_equal_the_unrolled_ones(three_pairs):
-    from unipr3d_jax.layer_stacking import stack_layers
+    from unipr3d_jax.weights.layer_stacking import stack_layers
 
     config, variables, images = three_pairs
     reference = _lora_gradients(config, variables, images)

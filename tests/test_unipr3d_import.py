@@ -12,8 +12,9 @@ from flax import traverse_util
 from safetensors.numpy import load_file, save_file
 
 from unipr3d_jax import HeadConfig, load_backbone, load_unipr3d, preset
-from unipr3d_jax.checkpoint_io import TensorSource, open_checkpoint
-from unipr3d_jax.convert import ConversionError, convert_source, main
+from unipr3d_jax.convert import main
+from unipr3d_jax.weights.checkpoint_files import TensorSource, open_checkpoint
+from unipr3d_jax.weights.torch_mapping import ConversionError, convert_source
 
 
 def _full_layout(fixtures_dir, variant):
@@ -100,7 +101,7 @@ def test_converted_directory_round_trip(tmp_path, fixtures_dir, capsys):
     assert main([str(src), str(tmp_path / "converted"), "--dino-num-heads", "4"]) == 0
     out = capsys.readouterr().out
     assert "lora_alpha=8: not stored" in out and "applied on top of the stored base weights" in out
-    report = json.loads((tmp_path / "converted" / "conversion_report.json").read_text())
+    report = json.loads((tmp_path / "converted" / "provenance.json").read_text())["converted_from"]
     assert report["model"] == "unipr3d" and report["mapped_tensors"] == 186
     model_dir, variables_dir = load_unipr3d(tmp_path / "converted")
     model_file, variables_file = load_unipr3d(src, dino_num_heads=4)
@@ -120,7 +121,7 @@ def test_ignored_lora_is_reported_as_dropped(fixtures_dir):
 
 
 def test_loaders_refuse_the_other_kind(fixtures_dir):
-    with pytest.raises(ConversionError, match="holds a UniPR-3D model; load it with load_unipr3d"):
+    with pytest.raises(ValueError, match="holds a UniPR-3D model; load it with load_unipr3d"):
         load_backbone(fixtures_dir / "unipr3d_tiny.safetensors", dino_num_heads=4)
-    with pytest.raises(ConversionError, match="holds a VGGT backbone; load it with load_backbone"):
+    with pytest.raises(ValueError, match="holds a VGGT backbone; load it with load_backbone"):
         load_unipr3d(fixtures_dir / "vggt_tiny.safetensors")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any
 
 from unipr3d_jax.lora import LoRASettings
@@ -22,8 +21,8 @@ def _replace(self, **changes: Any):
     return dataclasses.replace(self, **changes)
 
 
-def _to_json(self) -> str:
-    return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+def _to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
 
 
 def _from_dict(cls, values: dict[str, Any], source: str = "config"):
@@ -62,7 +61,7 @@ class BackboneConfig:
     compute_dtype: str = "float32"
     remat: str = "none"  # "full" recomputes each aggregator block; "dots" keeps its matmul outputs
     # The `depth` frame/global block pairs as one scanned block (one compiled layer pair instead of `depth`): its
-    # parameters are stacked along a leading layer axis under "layer_pairs" (unipr3d_jax.layer_stacking).
+    # parameters are stacked along a leading layer axis under "layer_pairs" (unipr3d_jax.weights.layer_stacking).
     scan_layers: bool = False
 
     def __post_init__(self):
@@ -110,7 +109,7 @@ class BackboneConfig:
         return LoRASettings(self.lora_rank, self.lora_alpha, self.lora_dropout) if self.lora_rank else None
 
     replace = _replace
-    to_json = _to_json
+    to_dict = _to_dict
     from_dict = classmethod(_from_dict)
 
 
@@ -151,6 +150,7 @@ class HeadConfig:
             raise ValueError(f"HeadConfig.dropout must be in [0, 1), got {self.dropout!r}")
 
     replace = _replace
+    to_dict = _to_dict
     from_dict = classmethod(_from_dict)
 
 
@@ -166,14 +166,47 @@ class UniPR3DConfig:
         h = self.heads
         return 2 * h.num_clusters * h.cluster_dim + 3 * h.token_dim
 
-    def to_json(self) -> str:
-        return json.dumps({"model": "unipr3d", **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+    def replace(self, **changes: Any) -> UniPR3DConfig:
+        """Changes backbone fields (`lora_rank=0`) and/or whole parts (`heads=HeadConfig(...)`)."""
+        parts = {k: changes.pop(k) for k in ("backbone", "heads") if k in changes}
+        backbone = parts.get("backbone", self.backbone)
+        return UniPR3DConfig(backbone.replace(**changes) if changes else backbone, parts.get("heads", self.heads))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"backbone": self.backbone.to_dict(), "heads": self.heads.to_dict()}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> UniPR3DConfig:
-        values = dict(values)
-        if values.pop("model", "unipr3d") != "unipr3d" or set(values) != {"backbone", "heads"}:
-            raise ValueError(f"{source}: expected a UniPR-3D config with keys model='unipr3d', backbone, heads; "
+        if set(values) != {"backbone", "heads"}:
+            raise ValueError(f"{source}: expected a UniPR-3D config with keys backbone and heads; "
                              f"got keys {sorted(values)}")
-        return cls(BackboneConfig.from_dict(values["backbone"], source),
-                   HeadConfig.from_dict(values["heads"], source))
+        return cls(BackboneConfig.from_dict(dict(values["backbone"]), f"{source}.backbone"),
+                   HeadConfig.from_dict(dict(values["heads"]), f"{source}.heads"))
+
+
+# The small model of the tests, the `:tiny` variants and the demo: every part of the real one, at sizes that train
+# on a laptop CPU in minutes. Its backbone is the size of the PyTorch fixtures' tiny aggregator.
+TINY_HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32, token_mid_dim=16,
+                        token_post_hidden_dim=16, token_dim=16)
+
+
+def tiny_unipr3d(**backbone_overrides: Any) -> UniPR3DConfig:
+    return UniPR3DConfig(preset("tiny", **{"lora_rank": 4, "lora_alpha": 8.0, **backbone_overrides}), TINY_HEADS)
+
+
+ModelConfig = BackboneConfig | UniPR3DConfig
+_KINDS = {"vggt": BackboneConfig, "unipr3d": UniPR3DConfig}
+
+
+def model_config_to_dict(config: ModelConfig) -> dict[str, Any]:
+    """The config with its kind under "model" ("vggt": a backbone alone, "unipr3d": the whole model)."""
+    kind = next(k for k, cls in _KINDS.items() if isinstance(config, cls))
+    return {"model": kind, **config.to_dict()}
+
+
+def model_config_from_dict(values: dict[str, Any], source: str) -> ModelConfig:
+    values = dict(values)
+    kind = values.pop("model", None)
+    if kind not in _KINDS:
+        raise ValueError(f"{source}: 'model' must be one of {sorted(_KINDS)}, got {kind!r}")
+    return _KINDS[kind].from_dict(values, source)

@@ -17,7 +17,7 @@ import numpy as np
 
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.images import check_image_range
-from unipr3d_jax.loading import load_backbone
+from unipr3d_jax.weights import load_backbone
 
 
 def parse_size(text: str) -> tuple[int, int]:

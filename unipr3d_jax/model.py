@@ -14,9 +14,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 
 from unipr3d_jax.backbone import VGGTBackbone
-from unipr3d_jax.config import UniPR3DConfig
+from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
 from unipr3d_jax.heads import SaladHead
 from unipr3d_jax.lora import fold_adapters
 
@@ -46,7 +47,7 @@ class UniPR3D(nn.Module):
     `frame_mask` (B, S), True for real frames, lets sequences of different lengths share a batch: padded frames
     are left out of global attention, pooling and transport (their pixels are replaced by zeros first).
     `deterministic=False` enables dropout (heads, LoRA) and needs the rng "dropout". `dino`: the images'
-    DINOv2 outputs, precomputed with `encode_frames` (see `unipr3d_jax.windows`).
+    DINOv2 outputs, precomputed with `backbone.encode_frames` (the inference engine's frame cache).
     """
 
     config: UniPR3DConfig
@@ -78,6 +79,18 @@ def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
     grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
     side = grid * config.backbone.patch_size
     return model, jax.jit(model.init)(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
+
+
+def variable_shapes(config: BackboneConfig | UniPR3DConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
+    """Every variable leaf's path (collection first) and shape for this config of the whole model or of a backbone
+    alone, without allocating anything."""
+    if isinstance(config, UniPR3DConfig):
+        abstract = jax.eval_shape(lambda key: init_unipr3d(config, key)[1], jax.random.key(0))
+    else:
+        p = config.patch_size
+        images = jax.ShapeDtypeStruct((1, 2, p, p, 3), jnp.float32)
+        abstract = jax.eval_shape(VGGTBackbone(config).init, jax.random.key(0), images)
+    return {path: tuple(leaf.shape) for path, leaf in traverse_util.flatten_dict(abstract).items()}
 
 
 def merge_lora(model: UniPR3D, variables: dict) -> dict:

@@ -20,7 +20,6 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from unipr3d_jax.config import UniPR3DConfig
-from unipr3d_jax.convert import config_from_json, config_json, write_converted
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
 from unipr3d_jax.inference import Describer
@@ -34,6 +33,7 @@ from unipr3d_jax.training.model_init import initial_model
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, split_variables, trainable_paths
 from unipr3d_jax.training.settings import check_config
 from unipr3d_jax.training.step import TrainState, compile_train_step, loss_function, new_state
+from unipr3d_jax.weights.model_dir import config_from_json, config_to_json, write_model_dir
 
 _log = logging.getLogger(__name__)
 MODEL_CONFIG_FILE = "model_config.json"
@@ -106,7 +106,7 @@ class Run:
         if latest is None:
             mc, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
             if jax.process_index() == 0:
-                model_config_path.write_text(config_json(mc) + "\n")
+                model_config_path.write_text(config_to_json(mc) + "\n")
             stage = self.stages[0]
             optimizer, _ = self._optimizer(stage)
             paths = trainable_paths(variables, stage.trainable)
@@ -117,7 +117,7 @@ class Run:
     def restore(self, step: int):
         """(model config, state, data position) of this run's checkpoint at `step`."""
         model_config_path = self.workdir / MODEL_CONFIG_FILE
-        mc = config_from_json(model_config_path.read_text(), str(model_config_path))
+        mc = config_from_json(model_config_path)
         stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
         abstract_vars = jax.eval_shape(lambda: init_unipr3d(mc, jax.random.PRNGKey(0))[1])
@@ -261,8 +261,8 @@ class Run:
             return
         target = self.workdir / "model"
         shutil.rmtree(target, ignore_errors=True)
-        report = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
-        write_converted(target, mc, variables, report)
+        write_model_dir(target, mc, variables, {"trained_by": "unipr3d_jax train.py", "step": int(state.step),
+                                                "workdir": str(self.workdir)})
 
 
 def train(config) -> dict:

@@ -8,6 +8,7 @@ from flax import traverse_util
 from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig, preset
 from unipr3d_jax.model import init_unipr3d
 from unipr3d_jax.training.optimizer import HEADS
+from unipr3d_jax.weights import load_backbone, load_unipr3d
 
 
 def model_config(config, backbone: BackboneConfig | None = None) -> UniPR3DConfig:
@@ -38,8 +39,6 @@ def _replace_subtree(variables: dict, loaded: dict, prefix: tuple, source: str) 
 
 def initial_model(config, rng) -> tuple[UniPR3DConfig, dict]:
     """(model config, variables) to start a run from, as config.init asks."""
-    from unipr3d_jax.loading import load_backbone, load_unipr3d
-
     init = config.init
     backbone_variables = None
     backbone = None

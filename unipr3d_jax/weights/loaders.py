@@ -1,4 +1,4 @@
-"""`load_backbone` and `load_unipr3d`: a model and its variables from a PyTorch checkpoint or a converted directory."""
+"""`load_backbone` and `load_unipr3d`: a model and its variables from a PyTorch checkpoint or a model directory."""
 
 from __future__ import annotations
 
@@ -6,26 +6,15 @@ import os
 from pathlib import Path
 
 import jax
-import numpy as np
-from flax import traverse_util
 
 from unipr3d_jax.backbone import VGGTBackbone
-from unipr3d_jax.checkpoint_io import open_checkpoint
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
-from unipr3d_jax.convert import (
-    CONFIG_FILE,
-    STORED_LORA_CHOICES,
-    VARIABLES_DIR,
-    ConversionError,
-    config_from_json,
-    convert_source,
-    lora_description,
-    target_shapes,
-    this_process_checkpointer,
-)
-from unipr3d_jax.layer_stacking import stack_layers, unstack_layers
 from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
+from unipr3d_jax.weights.checkpoint_files import open_checkpoint
+from unipr3d_jax.weights.layer_stacking import stack_layers, unstack_layers
+from unipr3d_jax.weights.model_dir import read_model_dir
+from unipr3d_jax.weights.torch_mapping import STORED_LORA_CHOICES, convert_source, lora_description
 
 # Fields that only change how the model computes, not which weights it has.
 _RUNTIME_FIELDS = {"attention_implementation", "compute_dtype", "remat"}
@@ -34,8 +23,8 @@ _RUNTIME_FIELDS = {"attention_implementation", "compute_dtype", "remat"}
 def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, dict]:
     """Returns (module, {"params": ...}) for `module.apply`.
 
-    `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a directory written by
-    `python -m unipr3d_jax.convert`. `overrides` are BackboneConfig fields: for a directory only runtime fields
+    `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a model directory
+    (written by `python -m unipr3d_jax.convert` or a training run). `overrides` are BackboneConfig fields: for a directory only runtime fields
     such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
     `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says;
     `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored.
@@ -64,7 +53,7 @@ def load_unipr3d(src: str | os.PathLike, stored_lora: str = "apply", lora_alpha:
         config, variables = _load(src, UniPR3DConfig, overrides)
         if stored_lora == "ignore" and LORA_COLLECTION in variables:
             variables = {k: v for k, v in variables.items() if k != LORA_COLLECTION}
-            config = UniPR3DConfig(config.backbone.replace(lora_rank=0), config.heads)
+            config = config.replace(lora_rank=0)
     else:
         config, variables = _load(src, UniPR3DConfig, dict(overrides, stored_lora=stored_lora,
                                                            lora_alpha=lora_alpha))
@@ -81,12 +70,6 @@ def inference_compute_dtype() -> str:
     return "float32" if jax.default_backend() == "cpu" else "bfloat16"
 
 
-def _with_backbone(config, **changes):
-    if isinstance(config, UniPR3DConfig):
-        return UniPR3DConfig(config.backbone.replace(**changes), config.heads)
-    return config.replace(**changes)
-
-
 def _load(src: Path, kind: type, overrides: dict):
     """(config, variables); compute_dtype and scan_layers (the parameter layout) are applied after reading, so a
     model stored in either layout loads in either."""
@@ -100,39 +83,17 @@ def _load(src: Path, kind: type, overrides: dict):
     backbone = config.backbone if isinstance(config, UniPR3DConfig) else config
     if scan is not None and scan != backbone.scan_layers:
         variables = stack_layers(variables, backbone.depth) if scan else unstack_layers(variables)
-    config = _with_backbone(config, compute_dtype=dtype, scan_layers=backbone.scan_layers if scan is None else scan)
+    config = config.replace(compute_dtype=dtype, scan_layers=backbone.scan_layers if scan is None else scan)
     if not isinstance(config, kind):
         found, loader = ("a UniPR-3D model", "load_unipr3d") if isinstance(config, UniPR3DConfig) else (
             "a VGGT backbone", "load_backbone")
-        raise ConversionError(f"{src}: holds {found}; load it with {loader}")
+        raise ValueError(f"{src}: holds {found}; load it with {loader}")
     return config, jax.device_put(variables)
 
 
 def _load_converted(directory: Path, overrides: dict):
-    config_path = directory / CONFIG_FILE
-    if not config_path.is_file() or not (directory / VARIABLES_DIR).is_dir():
-        raise FileNotFoundError(f"{directory}: not a converted model (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
     size_overrides = sorted(set(overrides) - _RUNTIME_FIELDS)
     if size_overrides:
-        raise ValueError(f"{directory}: {size_overrides} are fixed by the converted weights; only "
+        raise ValueError(f"{directory}: {size_overrides} are fixed by the stored weights; only "
                          f"{sorted(_RUNTIME_FIELDS)} can be overridden")
-    config = config_from_json(config_path.read_text(), str(config_path))
-    if isinstance(config, UniPR3DConfig):
-        config = UniPR3DConfig(config.backbone.replace(**overrides), config.heads)
-    else:
-        config = config.replace(**overrides)
-    expected = target_shapes(config)
-    checkpointer = this_process_checkpointer()
-    stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
-    stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
-    if stored_shapes != expected:
-        missing = sorted("/".join(p) for p in set(expected) - set(stored_shapes))
-        extra = sorted("/".join(p) for p in set(stored_shapes) - set(expected))
-        wrong = sorted(f"{'/'.join(p)}: stored {stored_shapes[p]}, config needs {s}"
-                       for p, s in expected.items() if p in stored_shapes and stored_shapes[p] != s)
-        raise ConversionError(f"{directory}: stored variables do not match {CONFIG_FILE}: missing {missing}, "
-                              f"unexpected {extra}, shape mismatches {wrong}")
-    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # not the devices of the process that wrote it
-    target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
-                                           for p, s in expected.items()})
-    return config, checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+    return read_model_dir(directory, overrides)

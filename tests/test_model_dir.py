@@ -1,0 +1,61 @@
+"""The model directory: versioned, backward compatible, refused clearly when it is not one this code reads."""
+
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from unipr3d_jax import load_unipr3d, tiny_unipr3d
+from unipr3d_jax.model import init_unipr3d
+from unipr3d_jax.weights.model_dir import (
+    CONFIG_FILE,
+    FORMAT_VERSION,
+    PROVENANCE_FILE,
+    ModelDirError,
+    config_from_json,
+    write_model_dir,
+)
+
+
+def test_a_directory_written_before_versioning_gives_the_same_descriptors(fixtures_dir):
+    # Written by the converter of commit e2fb01b (no format_version, conversion_report.json): see fixtures/README.md.
+    legacy = fixtures_dir / "model_dir_v0"
+    model, variables = load_unipr3d(legacy / "unipr3d_tiny")
+    expected = np.load(legacy / "descriptors.npz")
+    got = np.asarray(model.apply(variables, expected["images"]))
+    np.testing.assert_array_equal(got, expected["descriptors"])
+
+
+def test_written_directories_carry_the_version_and_round_trip(tmp_path):
+    config = tiny_unipr3d()
+    _, variables = init_unipr3d(config, jax.random.key(3))
+    target = write_model_dir(tmp_path / "model", config, variables, {"trained_by": "test"})
+    stored = json.loads((target / CONFIG_FILE).read_text())
+    assert stored["format_version"] == FORMAT_VERSION and stored["model"] == "unipr3d"
+    assert json.loads((target / PROVENANCE_FILE).read_text()) == {"trained_by": "test"}
+    model, loaded = load_unipr3d(target)
+    assert model.config == config
+    images = np.random.default_rng(0).uniform(size=(1, 2, 42, 42, 3)).astype(np.float32)
+    np.testing.assert_array_equal(model.apply(loaded, images), model.apply(variables, images))
+
+
+def test_a_newer_version_is_refused_naming_the_file(tmp_path, fixtures_dir):
+    target = tmp_path / "newer"
+    shutil.copytree(fixtures_dir / "model_dir_v0" / "unipr3d_tiny", target)
+    values = json.loads((target / CONFIG_FILE).read_text())
+    (target / CONFIG_FILE).write_text(json.dumps({**values, "format_version": FORMAT_VERSION + 1}))
+    with pytest.raises(ModelDirError, match=rf"{target / CONFIG_FILE}: format_version {FORMAT_VERSION + 1}"):
+        load_unipr3d(target)
+
+
+@pytest.mark.parametrize("text, problem", [("{", "not a readable model config"),
+                                           ('{"model": "resnet"}', "'model' must be one of"),
+                                           ('{"model": "unipr3d", "backbone": {}}', "keys backbone and heads")])
+def test_a_damaged_config_is_refused_naming_the_file(tmp_path, text, problem):
+    path = tmp_path / CONFIG_FILE
+    path.write_text(text)
+    with pytest.raises(ModelDirError, match=problem) as error:
+        config_from_json(path)
+    assert str(path) in str(error.value)

@@ -1,0 +1,118 @@
+"""The project's model directory: one writer and one reader for what the converter and the trainer's export produce.
+
+    <dir>/variables/        Orbax checkpoint of the variables (per-block layout unless config says scan_layers)
+    <dir>/config.json       the model config with its kind ("vggt" or "unipr3d") and `format_version`
+    <dir>/provenance.json   where the weights came from (the conversion report, or the training run)
+
+A directory appears atomically (written beside it, then renamed). Directories written before `format_version`
+existed (with `conversion_report.json` instead of `provenance.json`) are version 0 and read the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import traverse_util
+
+from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
+from unipr3d_jax.model import variable_shapes
+
+FORMAT_VERSION = 1
+VARIABLES_DIR, CONFIG_FILE, PROVENANCE_FILE = "variables", "config.json", "provenance.json"
+
+
+class ModelDirError(ValueError):
+    """A directory that is not a readable model directory of this version; the message names the file."""
+
+
+def config_to_json(config: ModelConfig) -> str:
+    return json.dumps({"format_version": FORMAT_VERSION, **model_config_to_dict(config)}, indent=2, sort_keys=True)
+
+
+def config_from_json(path: Path) -> ModelConfig:
+    """The model config stored at `path` (a model directory's config.json, or a training run's model_config.json)."""
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ModelDirError(f"{path}: not a readable model config ({error})") from error
+    if not isinstance(values, dict):
+        raise ModelDirError(f"{path}: expected a JSON object, got {type(values).__name__}")
+    version = values.pop("format_version", 0)
+    if version not in range(FORMAT_VERSION + 1):
+        raise ModelDirError(f"{path}: format_version {version!r}; this unipr3d_jax reads versions 0 to "
+                            f"{FORMAT_VERSION} (a newer version wrote it: upgrade unipr3d_jax)")
+    try:
+        return model_config_from_dict(values, str(path))
+    except (TypeError, ValueError) as error:
+        raise ModelDirError(str(error)) from error
+
+
+def this_process_checkpointer():
+    """An Orbax checkpointer that this process uses alone: a model directory is written by one process (also inside
+    a multi-process training run, which exports from process 0) and read by each process on its own."""
+    import orbax.checkpoint as ocp
+
+    alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
+                                               active_processes={jax.process_index()})
+    return ocp.StandardCheckpointer(multiprocessing_options=alone)
+
+
+def check_output_free(dst: str | os.PathLike) -> Path:
+    dst = Path(dst).absolute()
+    if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
+        raise FileExistsError(f"{dst}: already exists; choose a new output directory or remove it")
+    return dst
+
+
+def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, provenance: dict) -> Path:
+    """Writes variables, config and provenance into a temporary sibling, then renames it to `dst` (which must not
+    exist, or be empty)."""
+    dst = check_output_free(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    staging = dst.parent / f".{dst.name}.partial-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    try:
+        checkpointer = this_process_checkpointer()
+        checkpointer.save(staging / VARIABLES_DIR, variables)
+        checkpointer.wait_until_finished()
+        (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
+        (staging / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
+        if dst.exists():
+            dst.rmdir()
+        os.replace(staging, dst)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return dst
+
+
+def is_model_dir(path: Path) -> bool:
+    return path.is_dir() and (path / CONFIG_FILE).is_file() and (path / VARIABLES_DIR).is_dir()
+
+
+def read_model_dir(directory: Path, runtime_changes: dict) -> tuple[ModelConfig, dict]:
+    """(config with `runtime_changes` applied, variables on this process's first device); the stored shapes must
+    be those the config needs."""
+    if not is_model_dir(directory):
+        raise ModelDirError(f"{directory}: not a model directory (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
+    config = config_from_json(directory / CONFIG_FILE).replace(**runtime_changes)
+    expected = variable_shapes(config)
+    checkpointer = this_process_checkpointer()
+    stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
+    stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
+    if stored_shapes != expected:
+        missing = sorted("/".join(p) for p in set(expected) - set(stored_shapes))
+        extra = sorted("/".join(p) for p in set(stored_shapes) - set(expected))
+        wrong = sorted(f"{'/'.join(p)}: stored {stored_shapes[p]}, config needs {s}"
+                       for p, s in expected.items() if p in stored_shapes and stored_shapes[p] != s)
+        raise ModelDirError(f"{directory}: stored variables do not match {CONFIG_FILE}: missing {missing}, "
+                            f"unexpected {extra}, shape mismatches {wrong}")
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # not the devices of the process that wrote it
+    target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
+                                           for p, s in expected.items()})
+    return config, checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
