@@ -1,0 +1,178 @@
+"""The result tables of benchmarks/README.md, written from benchmarks/results/*.json.
+
+    python benchmarks/tables.py           # rewrites every table between <!-- table NAME --> and <!-- /table -->
+    python benchmarks/tables.py --check   # exits 1 naming the tables that differ from their JSON
+
+Each table names the JSON files it was made from and the machine they record; the prose around it is written by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+README = HERE / "README.md"
+MARKED = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.DOTALL)
+
+
+def ms(value: float) -> str:
+    return f"{value:,.1f} ms" if value < 100 else f"{value:,.0f} ms"
+
+
+def seconds(value: float) -> str:
+    return f"{value:.1f} s"
+
+
+def ratio(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def count(value: float) -> str:
+    return f"{value:,.0f}" if value >= 100 else f"{value:.1f}"
+
+
+def percent(value: float) -> str:
+    return f"{100 * value:.0f} %"
+
+
+def each(make_row):
+    return lambda records: [make_row(r) for r in records]
+
+
+# name -> (result files, headers, rows from the records); files are read in order and their records concatenated.
+TABLES = {
+    "attention-vs-torch": (["attention_vs_torch"], [
+        "tokens", "JAX implementation", "JAX", "PyTorch SDPA", "JAX / PyTorch speed", "XLA temporaries"],
+        each(lambda r: [f"{r['tokens']:,}", r["implementation"], ms(r["ms"]), ms(r["torch_sdpa_ms"]),
+                   ratio(r["jax_speedup"]), f"{r['xla_temp_gib']:.2f} GiB"])),
+    "block-ops-vs-torch": (["block_ops_vs_torch"], ["operation", "JAX", "PyTorch", "JAX / PyTorch speed"],
+                           each(lambda r: [r["op"], ms(r["jax_ms"]), "-" if r["torch_ms"] is None else ms(r["torch_ms"]),
+                                      ratio(r["jax_speedup"])])),
+    "backbone-vs-reference": (["backbone_vs_reference_default"], [
+        "frames", "JAX compile", "JAX", "PyTorch", "JAX / PyTorch speed", "XLA temporaries",
+        "peak memory growth JAX / PyTorch", "max abs difference"],
+        each(lambda r: [r["frames"], seconds(r["jax_compile_s"]), seconds(r["jax_s"]), seconds(r["torch_s"]),
+                   f"**{r['jax_speedup']:.2f}**", f"{r['jax_xla_temp_gib']:.2f} GiB",
+                   f"{r['jax_peak_growth_gib']:.2f} / {r['torch_peak_growth_gib']:.2f} GiB",
+                   f"{r['max_abs_diff']:.1e} (outputs up to {r['max_abs_output']:.1f})"])),
+    "backbone": (["backbone_tiny_70x98_s3_b2_default", "backbone_tiny_392x518_s5_b1_default",
+                  "backbone_base_196x252_s2_b1_default"], [
+        "preset", "params", "input (B x S x HxW)", "compile", "latency (median)", "frames/s", "XLA GFLOP"],
+        each(lambda r: [r["size"], f"{r['params_M']:.2f} M" if r["params_M"] < 10 else f"{r['params_M']:.0f} M",
+                   f"{r['batch']} x {r['frames']} x {r['resolution']}", seconds(r["compile_s"]),
+                   ms(r["latency_ms"]), count(r["frames_per_s"]), f"{r['gflop']:.3g}"])),
+    "descriptor": (["descriptor_tiny_392x518_s1_b4", "descriptor_tiny_392x518_s5_b1"], [
+        "input (B x S)", "compile", "latency (median)", "images/s", "sequences/s"],
+        each(lambda r: [f"{r['batch']} x {r['frames']}", seconds(r["compile_s"]), ms(r["latency_ms"]),
+                   count(r["images_per_s"]), count(r["sequences_per_s"])])),
+    "resize-fidelity": (["resize_fidelity_392x518"], [
+        "resizer", "max abs", "mean abs", "exact values", "time per image"],
+        each(lambda r: [f"`{r['resizer']}`", r["max_abs_levels"], f"{r['mean_abs_levels']:.2f}",
+                   percent(r["exact_fraction"]), ms(r["ms_per_image"])])),
+    "input-pipeline": (["input_pipeline"], ["decoding worker processes", "images/s"],
+                       each(lambda r: [r["workers"], count(r["images_per_s"])])),
+    "inference-devices": (["inference_devices_small_112x140"], [
+        "devices", "rows per device", "compilations", "first pass (with compile)", "steady pass", "images/s"],
+        each(lambda r: [r["devices"], r["per_device_batch"], r["compiles"], seconds(r["first_pass_s"]),
+                   f"{r['steady_pass_s']:.2f} s", count(r["images_per_s"])])),
+    "inference-frame-cache": (["inference_frame_cache_small_112x140"], [
+        "frame cache", "windows", "frames in the windows", "DINOv2 passes", "seconds", "R@1", "R@5"],
+        each(lambda r: ["on" if r["frame_cache"] else "off", r["windows"], r["frames_in_windows"], r["dino_passes"],
+                   f"{r['seconds']:.1f}", f"{r['R@1']:.1f}", f"{r['R@5']:.1f}"])),
+    "search": (["search_d256_float16", "search_d1024_float16", "search_d1024_float16_chunk16384"], [
+        "method", "database rows", "dim", "database size", "queries", "queries/s", "peak memory"],
+        each(lambda r: [{"jax": f"JAX, chunks of {r['chunk_rows']:,}", "numpy": "numpy, full matrix"}[r["method"]],
+                        f"{r['database']:,}",
+                   f"{r['dim']:,}", f"{r['database_GB'] * 1e3:,.0f} MB", r["queries"], count(r["queries_per_s"]),
+                   f"{r['peak_rss_GB']:.2f} GB"])),
+    "float16-recall": (["float16_recall"], [
+        "storage", "R@1", "R@5", "R@10", "top-1 same as float32", "top-10 overlap"],
+        each(lambda r: [r["storage"], f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}",
+                   percent(r["top1_agreement"]), percent(r["top10_overlap"])])),
+    "convert-memory": (["convert_memory_safetensors", "convert_memory_pt"], [
+        "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
+        each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
+                   f"{r['peak_rss_GB']:.2f} GB", f"{r['peak_over_checkpoint']:.2f}", f"{r['convert_s']:.0f} s"])),
+    "train-step": (["train_step_tiny_56x70_S3"], [
+        "compute", "remat", "compile", "step", "images/s", "XLA temp memory"],
+        each(lambda r: [r["dtype"], r["remat"], seconds(r["compile_s"]), ms(r["step_ms"]), count(r["images_per_s"]),
+                   f"{r['temp_MB']:.0f} MB"])),
+}
+
+
+def _sinkhorn_rows(records: list[dict]) -> list[list]:
+    """One row per (iterations, solver), forward and forward + backward side by side."""
+    latency = {(r["iters"], r["solver"], r["mode"]): r["latency_ms"] for r in records}
+    keys = list(dict.fromkeys((r["iters"], r["solver"]) for r in records))
+    return [[iters, solver, ms(latency[iters, solver, "forward"]), ms(latency[iters, solver, "forward+backward"])]
+            for iters, solver in keys]
+
+
+TABLES["sinkhorn"] = (["sinkhorn_b4_m64_n5180"], ["iterations", "solver", "forward", "forward + backward"],
+                      _sinkhorn_rows)
+
+
+def _read(files: list[str]) -> tuple[list[dict], list[dict]]:
+    records, machines = [], []
+    for name in files:
+        data = json.loads((HERE / "results" / f"{name}.json").read_text())
+        records += data["results"]
+        machines.append(data["machine"])
+    return records, machines
+
+
+def _machine_line(files: list[str], machines: list[dict]) -> str:
+    described = list(dict.fromkeys(f"{m['cpu']} ({m['cpu_cores']} cores, {m['device']} x {m['device_count']}, "
+                                   f"jax {m['jax']})" for m in machines))
+    sources = ", ".join(f"`results/{f}.json`" for f in files)
+    return f"Machine: {'; '.join(described)}. From {sources}."
+
+
+def render(name: str) -> str:
+    files, headers, make_rows = TABLES[name]
+    records, machines = _read(files)
+    rows = make_rows(records)
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n\n" + _machine_line(files, machines) + "\n"
+
+
+def rewrite(text: str) -> tuple[str, list[str]]:
+    """(text with every marked table rendered, the names of the tables that changed)."""
+    changed = []
+
+    def replace(match: re.Match) -> str:
+        name = match["name"]
+        if name not in TABLES:
+            raise KeyError(f"{README}: unknown table {name!r}; known: {sorted(TABLES)}")
+        body = render(name)
+        if body != match["body"]:
+            changed.append(name)
+        return match[1] + body + match[4]
+
+    return MARKED.sub(replace, text), changed
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table is out of date")
+    args = parser.parse_args(argv)
+    text = README.read_text()
+    new, changed = rewrite(text)
+    if args.check:
+        if changed:
+            print(f"{README}: out of date with results/*.json: {', '.join(changed)}; run python "
+                  f"benchmarks/tables.py", file=sys.stderr)
+            return 1
+        return 0
+    README.write_text(new)
+    print(f"{README}: rewrote {len(changed)} table(s)" + (f": {', '.join(changed)}" if changed else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
