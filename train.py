@@ -1,37 +1,9 @@
 """Fine-tunes UniPR-3D: `python train.py --config configs/seq5.py --config.data.root=/data/msls ...`.
 
-A variant goes after a colon (`configs/seq5.py:two_stage`, several comma-separated); any setting can be
-overridden with `--config.<key>=<value>`. Running the same command again resumes from the workdir's latest
-checkpoint. SIGTERM saves a checkpoint at the next step and exits with status 143.
+The command lives in unipr3d_jax/train_command.py (also installed as `unipr3d-train`).
 """
 
-from __future__ import annotations
-
-import sys
-
-from absl import app, logging
-from ml_collections import config_flags
-
-from unipr3d_jax.training.loop import INTERRUPTED, train
-from unipr3d_jax.training.settings import ConfigError
-
-_CONFIG = config_flags.DEFINE_config_file("config", None, "training settings (configs/seq5.py, configs/single_gsv.py)")
-
-
-def main(argv) -> int:
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    if _CONFIG.value is None:
-        raise app.UsageError("--config is required, e.g. --config configs/seq5.py")
-    logging.set_verbosity(logging.WARNING)  # Orbax reports every save at INFO
-    try:
-        result = train(_CONFIG.value)
-    except ConfigError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(f"{result['status']} at step {result['step']} ({result['skipped']} non-finite micro-batches skipped)")
-    return 143 if result["status"] == INTERRUPTED else 0
-
+from unipr3d_jax.train_command import console_main
 
 if __name__ == "__main__":
-    sys.exit(app.run(main))
+    console_main()

@@ -1,6 +1,6 @@
 """Backbone forward latency and throughput, compile time apart from steady state.
 
-    python benchmarks/backbone.py --size tiny --resolution 392x518 --frames 5 --batch 1
+    python benchmarks/backbone.py --preset tiny --image-size 392x518 --frames 5 --batch-size 1
 """
 
 from __future__ import annotations
@@ -17,16 +17,17 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import cost_and_memory, report, time_compiled
 
 from unipr3d_jax import init_backbone, preset
+from unipr3d_jax.cli import image_size
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.config import PRESETS
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", choices=sorted(PRESETS), default="tiny")
-    parser.add_argument("--resolution", default="392x518", help="HxW, multiples of 14")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    parser.add_argument("--image-size", default="392x518", help="HxW, multiples of 14")
     parser.add_argument("--frames", type=int, default=5)
-    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--attention", choices=["default", "xla", "cudnn", "blockwise", "splash"], default="default")
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
     parser.add_argument("--scan", action="store_true", help="the layer pairs as one scanned block")
@@ -35,11 +36,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--name", help="JSON name under benchmarks/results (default from the settings)")
     args = parser.parse_args()
-    height, width = (int(v) for v in args.resolution.split("x"))
+    height, width = image_size(args.image_size)
     implementation = None if args.attention == "default" else args.attention
-    config = preset(args.size, attention_implementation=implementation, compute_dtype=args.dtype,
+    config = preset(args.preset, attention_implementation=implementation, compute_dtype=args.dtype,
                     scan_layers=args.scan)
-    shape = (args.batch, args.frames, height, width, 3)
+    shape = (args.batch_size, args.frames, height, width, 3)
     if args.compile_only:
         compile_only(config, shape, args)
         return
@@ -49,13 +50,13 @@ def main() -> None:
                                                args.repeats)
     latency = statistics.median(times)
     row = {
-        "size": args.size, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,
-        "resolution": args.resolution, "frames": args.frames, "batch": args.batch, "dtype": args.dtype,
+        "size": args.preset, "params_M": sum(x.size for x in jax.tree.leaves(variables)) / 1e6,
+        "resolution": args.image_size, "frames": args.frames, "batch": args.batch_size, "dtype": args.dtype,
         "attention": args.attention, "scan": args.scan, "compile_s": compile_s, "latency_ms": latency * 1e3,
-        "min_ms": min(times) * 1e3, "frames_per_s": args.batch * args.frames / latency,
+        "min_ms": min(times) * 1e3, "frames_per_s": args.batch_size * args.frames / latency,
         **cost_and_memory(compiled, latency, args.dtype),
     }
-    settings = f"{args.size}_{args.resolution}_s{args.frames}_b{args.batch}_{args.attention}_{args.dtype}"
+    settings = f"{args.preset}_{args.image_size}_s{args.frames}_b{args.batch_size}_{args.attention}_{args.dtype}"
     name = args.name or f"backbone_{settings}" + ("_scan" if args.scan else "")
     report(name, [row], list(row))
 
@@ -70,12 +71,12 @@ def compile_only(config, shape, args) -> None:
     lowered = jax.jit(lambda v, x: model.apply(v, x)["layers"]).lower(variables, images)
     compiled = lowered.compile()
     memory = compiled.memory_analysis()
-    row = {"size": args.size, "resolution": args.resolution, "frames": args.frames, "batch": args.batch,
+    row = {"size": args.preset, "resolution": args.image_size, "frames": args.frames, "batch": args.batch_size,
            "dtype": args.dtype, "attention": args.attention, "scan": args.scan, "compile_s": time.perf_counter() - start,
            "hlo_MB": len(lowered.as_text()) / 2**20,
            "temp_GiB": memory.temp_size_in_bytes / 2**30 if memory is not None else None}
     attention = "" if args.attention == "default" else f"_{args.attention}"  # default: the earlier files' names
-    report(f"backbone_compile_{args.size}_{args.resolution}_s{args.frames}_{args.dtype}{attention}"
+    report(f"backbone_compile_{args.preset}_{args.image_size}_s{args.frames}_{args.dtype}{attention}"
            + ("_scan" if args.scan else ""), [row], list(row))
 
 

@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import report
 
 from unipr3d_jax import load_unipr3d
+from unipr3d_jax.cli import image_size
 from unipr3d_jax.data.synthetic import write_vg
 from unipr3d_jax.data.vg_format import vg_places
 from unipr3d_jax.data.pipelines import LoadFrames
@@ -34,9 +35,9 @@ def main() -> None:
     parser.add_argument("--dino-num-heads", type=int, default=4)
     parser.add_argument("--database", type=int, default=300)
     parser.add_argument("--queries", type=int, default=60)
-    parser.add_argument("--size", default="70x112")
+    parser.add_argument("--image-size", default="70x112")
     args = parser.parse_args()
-    size = tuple(int(v) for v in args.size.split("x"))
+    size = image_size(args.image_size)
     model, variables = load_unipr3d(args.checkpoint, dino_num_heads=args.dino_num_heads)
     with tempfile.TemporaryDirectory() as tmp:
         write_vg(Path(tmp), database=args.database, queries=args.queries, size_hw=size, workers=2)

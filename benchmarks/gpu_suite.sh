@@ -26,29 +26,29 @@ run() {  # run LIMIT_SECONDS SCRIPT ARGS...: one benchmark, its own process, cut
 }
 
 if [ "$backend" = "gpu" ]; then
-  full=(--size vggt_1b --resolution 392x518)
+  full=(--preset vggt_1b --image-size 392x518)
   for dtype in float32 bfloat16; do
     run 50 benchmarks/backbone.py "${full[@]}" --frames 5 --dtype "$dtype" --attention xla --repeats 10
   done
   run 50 benchmarks/backbone.py "${full[@]}" --frames 5 --dtype bfloat16 --attention cudnn --repeats 10
-  run 50 benchmarks/descriptor.py "${full[@]}" --frames 5 --batch 1 --dtype bfloat16 --attention cudnn --repeats 10
-  run 50 benchmarks/descriptor.py "${full[@]}" --frames 1 --batch 8 --dtype bfloat16 --attention cudnn --repeats 10
-  run 40 benchmarks/descriptor.py "${full[@]}" --frames 5 --batch 1 --dtype float32 --attention xla --repeats 5
-  run 120 benchmarks/train_step.py --size vggt_1b --resolution 392x518 --frames 5 --queries 1 --negatives 8 \
+  run 50 benchmarks/descriptor.py "${full[@]}" --frames 5 --batch-size 1 --dtype bfloat16 --attention cudnn --repeats 10
+  run 50 benchmarks/descriptor.py "${full[@]}" --frames 1 --batch-size 8 --dtype bfloat16 --attention cudnn --repeats 10
+  run 40 benchmarks/descriptor.py "${full[@]}" --frames 5 --batch-size 1 --dtype float32 --attention xla --repeats 5
+  run 120 benchmarks/train_step.py --preset vggt_1b --image-size 392x518 --frames 5 --queries 1 --negatives 8 \
     --dtypes bfloat16 --remat full --scan --repeats 3
-  run 40 benchmarks/search.py --sizes 100000 1000000 --dtype float16
+  run 40 benchmarks/search.py --database-rows 100000 1000000 --dtype float16
   devices=$($PYTHON -c 'import jax; print(jax.device_count())')
   run 90 benchmarks/inference.py "${full[@]}" --devices "$devices" --images 32 --frames 20
 else
   echo "no GPU (backend: $backend): checking the suite at tiny sizes on CPU (results in a temporary folder)"
   export BENCHMARK_RESULTS=${BENCHMARK_RESULTS:-$(mktemp -d)}
-  tiny=(--size tiny --resolution 56x70)
+  tiny=(--preset tiny --image-size 56x70)
   run 120 benchmarks/backbone.py "${tiny[@]}" --frames 5 --dtype bfloat16 --attention xla --repeats 2
-  run 120 benchmarks/descriptor.py "${tiny[@]}" --frames 5 --batch 1 --dtype float32 --repeats 2
+  run 120 benchmarks/descriptor.py "${tiny[@]}" --frames 5 --batch-size 1 --dtype float32 --repeats 2
   run 180 benchmarks/train_step.py "${tiny[@]}" --frames 3 --queries 1 --negatives 2 --dtypes bfloat16 \
     --remat full --small-heads --repeats 2
-  run 120 benchmarks/search.py --sizes 10000 --dtype float16
-  run 120 benchmarks/inference.py --size tiny --resolution 56x70 --images 16 --frames 10
+  run 120 benchmarks/search.py --database-rows 10000 --dtype float16
+  run 120 benchmarks/inference.py --preset tiny --image-size 56x70 --images 16 --frames 10
 fi
 
 if [ -n "${OUT:-}" ]; then

@@ -1,7 +1,7 @@
 """The inference engine (unipr3d_jax.inference): descriptor throughput against the number of devices, and the
 frame cache on MSLS-style sequences of 5 against describing every window from its frames.
 
-    python benchmarks/inference.py --size tiny --resolution 112x140 --devices 1 2 4 8
+    python benchmarks/inference.py --preset tiny --image-size 112x140 --devices 1 2 4 8
 
 On CPU the devices are simulated (`--xla_force_host_platform_device_count=8`, set here): they share the machine's
 cores, so this checks that the work is split (rows per device, one compilation per pass), not that it scales;
@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import report  # noqa: E402
 
 from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset  # noqa: E402
+from unipr3d_jax.cli import image_size
 from unipr3d_jax.config import PRESETS  # noqa: E402
 from unipr3d_jax.data.pipelines import LoadFrames  # noqa: E402
 from unipr3d_jax.data.registry import load_dataset  # noqa: E402
@@ -87,20 +88,20 @@ def frame_reuse(model, variables, size_hw, frames: int, batch: int) -> list[dict
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", choices=sorted(PRESETS), default="tiny")
-    parser.add_argument("--resolution", default="112x140", help="HxW, multiples of 14")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    parser.add_argument("--image-size", default="112x140", help="HxW, multiples of 14")
     parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8])
-    parser.add_argument("--batch", type=int, default=8, help="global batch (rounded up to the devices)")
+    parser.add_argument("--batch-size", type=int, default=8, help="global batch (rounded up to the devices)")
     parser.add_argument("--images", type=int, default=64, help="single images per scaling pass")
     parser.add_argument("--frames", type=int, default=40, help="frames per traversal of the MSLS world")
     args = parser.parse_args()
-    size_hw = tuple(int(v) for v in args.resolution.split("x"))
-    model, variables = init_unipr3d(UniPR3DConfig(preset(args.size), HeadConfig()), jax.random.key(0))
-    settings = f"{args.size}_{args.resolution}"
+    size_hw = image_size(args.image_size)
+    model, variables = init_unipr3d(UniPR3DConfig(preset(args.preset), HeadConfig()), jax.random.key(0))
+    settings = f"{args.preset}_{args.image_size}"
     scaling = device_scaling(model, variables, size_hw, [n for n in args.devices if n <= jax.device_count()],
-                             args.batch, args.images)
+                             args.batch_size, args.images)
     report(f"inference_devices_{settings}", scaling, list(scaling[0]))
-    reuse = frame_reuse(model, variables, size_hw, args.frames, args.batch)
+    reuse = frame_reuse(model, variables, size_hw, args.frames, args.batch_size)
     report(f"inference_frame_cache_{settings}", reuse, list(reuse[0]))
 
 

@@ -1,6 +1,6 @@
 """How far each resizer is from the reference's Pillow bilinear resize on real photographs, and how fast it is.
 
-    python benchmarks/resize_fidelity.py ../shared/images --size 392x518
+    python benchmarks/resize_fidelity.py ../shared/images --image-size 392x518
 """
 
 from __future__ import annotations
@@ -17,15 +17,16 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).parent))
 from common import report
 
+from unipr3d_jax.cli import image_size
 from unipr3d_jax.data.decode import read_rgb, resize_like_pil
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("folder", help="folder searched recursively for .png/.jpg photographs")
-    parser.add_argument("--size", default="392x518", help="HxW")
+    parser.add_argument("--image-size", default="392x518", help="HxW")
     args = parser.parse_args()
-    height, width = (int(v) for v in args.size.split("x"))
+    height, width = image_size(args.image_size)
     files = sorted(p for p in Path(args.folder).rglob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     resizers = {
         "resize_like_pil": lambda rgb: resize_like_pil(rgb, (height, width)),
@@ -45,11 +46,11 @@ def main() -> None:
             stats[name]["mean"].append(difference.mean())
             stats[name]["exact"].append((difference == 0).mean())
     sizes = sorted({Image.open(p).size for p in files})
-    rows = [{"resizer": name, "images": len(files), "source_sizes_wh": str(sizes), "target": args.size,
+    rows = [{"resizer": name, "images": len(files), "source_sizes_wh": str(sizes), "target": args.image_size,
              "max_abs_levels": s["max"], "mean_abs_levels": float(np.mean(s["mean"])),
              "exact_fraction": float(np.mean(s["exact"])), "ms_per_image": float(np.median(s["ms"]))}
             for name, s in stats.items()]
-    report(f"resize_fidelity_{args.size}", rows, list(rows[0]))
+    report(f"resize_fidelity_{args.image_size}", rows, list(rows[0]))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Exact top-k search throughput and peak memory: our chunked JAX search over a memory-mapped database against a
 numpy full-matrix search, for databases of 10^4 to 10^6 descriptors (dimension 256 on CPU; the model's is 17,152).
 
-    python benchmarks/search.py --sizes 10000 100000 1000000 --dim 256 --queries 256
+    python benchmarks/search.py --database-rows 10000 100000 1000000 --dim 256 --queries 256
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def _child(method: str, size: int, dim: int, queries: int, dtype: str, chunk: in
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--database-rows", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--dim", type=int, default=256)
     parser.add_argument("--queries", type=int, default=256)
     parser.add_argument("--chunk", type=int, default=65536)
@@ -60,7 +60,7 @@ def main() -> None:
 
     rows = []
     with tempfile.TemporaryDirectory() as folder:
-        for size in args.sizes:
+        for size in args.database_rows:
             path = Path(folder) / f"db_{size}_{args.dim}_{args.dtype}.npy"
             db = np.lib.format.open_memmap(path, mode="w+", dtype=args.dtype, shape=(size, args.dim))
             rng = np.random.default_rng(0)
@@ -78,8 +78,9 @@ def main() -> None:
                 rows.append({"method": method, "database": size, "dim": args.dim, "dtype": args.dtype,
                              "queries": args.queries, "database_GB": size * args.dim * np.dtype(args.dtype).itemsize
                              / 1e9, "seconds": measured["seconds"], "queries_per_s": args.queries / measured["seconds"],
-                             "peak_rss_GB": measured["peak_rss_GB"]})
-    report(f"search_d{args.dim}_{args.dtype}", rows, list(rows[0]))
+                             "peak_rss_GB": measured["peak_rss_GB"], "chunk_rows": args.chunk})
+    chunk = "" if args.chunk == 65536 else f"_chunk{args.chunk}"
+    report(f"search_d{args.dim}_{args.dtype}{chunk}", rows, list(rows[0]))
 
 
 if __name__ == "__main__":

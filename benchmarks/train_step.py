@@ -1,7 +1,7 @@
 """The seq5 train step (semi-hard triplet loss, heads + LoRA, AdamW with accumulation): compile time, step latency,
 images/s and the compiled step's memory, for a backbone size, resolution, precision and rematerialisation policy.
 
-    python benchmarks/train_step.py --size tiny --resolution 56x70 --frames 3 --queries 2 --negatives 3
+    python benchmarks/train_step.py --preset tiny --image-size 56x70 --frames 3 --queries 2 --negatives 3
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from ml_collections import ConfigDict
 sys.path.insert(0, str(Path(__file__).parent))
 from common import cost_and_memory, report
 
+from unipr3d_jax.cli import image_size
 from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, trainable_paths
@@ -31,8 +32,8 @@ OPTIMIZER = ConfigDict(dict(learning_rate=1e-5, weight_decay=9.5e-9, b1=0.9, b2=
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", default="tiny")
-    parser.add_argument("--resolution", default="56x70")
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--image-size", default="56x70")
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--queries", type=int, default=2)
     parser.add_argument("--negatives", type=int, default=3)
@@ -42,7 +43,7 @@ def main() -> None:
     parser.add_argument("--scan", action="store_true", help="the layer pairs as one scanned block")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    height, width = (int(v) for v in args.resolution.split("x"))
+    height, width = image_size(args.image_size)
     heads = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32, token_mid_dim=16,
                        token_post_hidden_dim=16, token_dim=16) if args.small_heads else HeadConfig()
     items = 1 + 2 + args.negatives
@@ -51,7 +52,7 @@ def main() -> None:
     rows = []
     for dtype in args.dtypes:
         for remat in args.remat:
-            config = UniPR3DConfig(preset(args.size, lora_rank=8, compute_dtype=dtype, remat=remat,
+            config = UniPR3DConfig(preset(args.preset, lora_rank=8, compute_dtype=dtype, remat=remat,
                                                    scan_layers=args.scan), heads)
             _, variables = init_unipr3d(config, jax.random.key(0))
             optimizer = make_optimizer(OPTIMIZER, learning_rate_schedule(OPTIMIZER, 1), 4)
@@ -73,13 +74,13 @@ def main() -> None:
                 jax.block_until_ready(metrics)
                 times.append(time.perf_counter() - start)
             latency = statistics.median(times)
-            rows.append({"size": args.size, "resolution": args.resolution, "frames": args.frames,
+            rows.append({"size": args.preset, "resolution": args.image_size, "frames": args.frames,
                          "sequences": args.queries * items, "dtype": dtype, "remat": remat, "scan": args.scan,
                          "compile_s": compile_s,
                          "step_ms": latency * 1e3, "images_per_s": images[:, :, :, 0, 0, 0].size / latency,
                          "temp_MB": getattr(memory, "temp_size_in_bytes", 0) / 2 ** 20,
                          **cost_and_memory(compiled, latency, dtype)})
-    report(f"train_step_{args.size}_{args.resolution}_S{args.frames}", rows, list(rows[0]))
+    report(f"train_step_{args.preset}_{args.image_size}_S{args.frames}", rows, list(rows[0]))
 
 
 if __name__ == "__main__":

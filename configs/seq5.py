@@ -26,15 +26,15 @@ def _cached_mining(c):
 
 
 def _bf16(c):
-    c.model.compute_dtype = "bfloat16"
+    c.model.backbone.compute_dtype = "bfloat16"
 
 
 def _scan(c):
-    c.model.scan_layers = True
+    c.model.backbone.scan_layers = True
 
 
 def _remat(c):
-    c.model.remat = "full"
+    c.model.backbone.remat = "full"
 
 
 def _tiny(c):
@@ -63,7 +63,6 @@ def get_config(variant: str = ""):
     c.grad_accumulation = 4
     c.loss.name = "semi_hard_triplet"
     c.loss.margin = 0.1
-    c.model.lora_rank, c.model.lora_alpha, c.model.lora_dropout = 8, 16.0, 0.1
     c.optimizer.learning_rate, c.optimizer.weight_decay = 1e-5, 9.5e-9
     c.optimizer.schedule, c.optimizer.end_factor, c.optimizer.decay_steps = "linear", 0.2, 4000
     c.stages = [dict(name="heads_lora", epochs=8, trainable=("heads", "lora"))]

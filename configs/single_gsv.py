@@ -16,7 +16,7 @@ def _paper(c):
 
 
 def _bf16(c):
-    c.model.compute_dtype = "bfloat16"
+    c.model.backbone.compute_dtype = "bfloat16"
 
 
 def _tiny(c):
@@ -40,7 +40,7 @@ def get_config(variant: str = ""):
     c.grad_accumulation = 1
     c.loss.name = "multi_similarity"
     c.loss.epsilon, c.loss.alpha, c.loss.beta, c.loss.base = 0.1, 1.0, 50.0, 0.0
-    c.model.lora_rank = 0
+    c.model.backbone.lora_rank = 0
     c.optimizer.learning_rate, c.optimizer.weight_decay = 6e-5, 9.5e-9
     c.optimizer.schedule, c.optimizer.end_factor, c.optimizer.decay_steps = "linear", 0.2, 4000
     c.stages = [dict(name="last_blocks", epochs=4, trainable=(

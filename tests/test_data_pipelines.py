@@ -86,7 +86,7 @@ def msls_train(tmp_path_factory):
     queries = [(f"Q{k}", list(range(5)), [(100.0 * k + 2 * i + 3, 0.0) for i in range(5)]) for k in (0, 3, 6, 9)]
     queries.append(("far", list(range(5)), [(5000.0 + i, 0.0) for i in range(5)]))
     write_msls_folder(root / "train_val/trondheim/database", msls_rows(db), seed=11)
-    write_msls_folder(root / "train_val/trondheim/query", msls_rows(queries, night={0}, sideways={7}), seed=12)
+    write_msls_folder(root / "train_val/trondheim/query", msls_rows(queries), seed=12)
     return msls_training_set(root, ("trondheim",))
 
 
@@ -95,8 +95,6 @@ def test_msls_training_set(msls_train):
     assert len(places.database) == 12 and len(places.queries) == 4  # the far query has no positive
     assert [p.tolist() for p in places.positives] == [[0], [3], [6], [9]]
     assert [n.tolist() for n in msls_train.non_negatives] == [[0], [3], [6], [9]]
-    # A night frame in query 0 and a sideways frame in query 1: each boost is N / (number of such queries).
-    np.testing.assert_allclose(msls_train.weights, [1 + 4, 1 + 4, 1, 1])
 
 
 def test_msls_tuples(msls_train):

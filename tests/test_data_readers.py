@@ -327,3 +327,7 @@ def test_place_set_checks(tmp_path):
     places = PlaceSet("x", tmp_path, (("db.jpg",),), (("../q.jpg",), ("q.jpg",)), (np.array([0]), np.array([0])))
     with pytest.raises(DatasetError, match=r"2 image\(s\).*\.\./q.jpg \(outside.*q.jpg \(missing\)"):
         places.check_files()
+    # A link inside the root to another disk is followed.
+    write_jpeg(tmp_path.parent / f"{tmp_path.name}_elsewhere.jpg", 1)
+    (tmp_path / "linked.jpg").symlink_to(tmp_path.parent / f"{tmp_path.name}_elsewhere.jpg")
+    PlaceSet("x", tmp_path, (("db.jpg",),), (("linked.jpg",),), (np.array([0]),)).check_files()

@@ -11,15 +11,11 @@ DEMO_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
 def test_demo_evaluates_trains_and_evaluates(tmp_path, capsys):
     config = tmp_path / "short_demo.py"
     config.write_text(f"""
-import importlib.util
-
-spec = importlib.util.spec_from_file_location("demo_config", {str(DEMO_CONFIG)!r})
-demo = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(demo)
+from unipr3d_jax.config_files import load_config_file
 
 
 def get_config():
-    c = demo.get_config()
+    c = load_config_file({str(DEMO_CONFIG)!r})
     c.max_steps, c.checkpoint.every_steps = 3, 2
     c.data.cities = c.data.cities[:3]
     c.mining.pool_size = 16

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from unipr3d_jax import load_unipr3d
+from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data import PlaceSet
 from unipr3d_jax.data.decode import load_image
@@ -17,12 +18,14 @@ from unipr3d_jax.data.salad_lists import nordland
 from unipr3d_jax.data.synthetic import write_vg
 from unipr3d_jax.data.vg_format import tokyo247
 from unipr3d_jax.evaluation import write_challenge_submission
+from unipr3d_jax.eval_command import _runs, run
 from unipr3d_jax.inference import Describer
 
 REPO = Path(__file__).parent.parent
-sys.path.insert(0, str(REPO))
-from configs.eval import get_config  # noqa: E402
-from eval import run  # noqa: E402
+
+
+def eval_config(datasets: str):
+    return load_config_file(f"{REPO / 'configs' / 'eval.py'}:{datasets}")
 
 
 def _brute_force_recall(database, queries, positives, ks):
@@ -38,7 +41,7 @@ def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
     queries = rng.normal(size=(len(places.queries), 8)).astype(np.float32)
     queries[::2] = database[10 * np.arange(0, len(queries), 2)] + 0.01  # every other query finds its frame
     np.savez(tmp_path / "descriptors.npz", database=database, queries=queries)
-    config = get_config("nordland")
+    config = eval_config("nordland")
     config.descriptors, config.workdir = str(tmp_path / "descriptors.npz"), str(tmp_path / "out")
     results = run(config)
     expected = _brute_force_recall(database, queries, places.positives, (1, 5, 10))
@@ -97,7 +100,7 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
 
     write_msls(tmp_path / "data" / "msls", cities=("cph", "sf"), frames=8, spacing=6.0, sequence_length=8,
                size_hw=size)
-    config = get_config("msls_val_seq")
+    config = eval_config("msls_val_seq")
     config.checkpoint, config.data_root, config.workdir = str(checkpoint), str(tmp_path / "data"), str(tmp_path / "o")
     config.image_size, config.batch_size, config.top_k, config.ks = size, 2, 6, (1, 5)
     stored = run(config)["msls_val_seq"]
@@ -128,9 +131,7 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
 
 
 def test_sequence_length_sweep_expands_only_sequence_sets():
-    from eval import _runs
-
-    config = get_config("nordland,nordland_seq,oxford1")
+    config = eval_config("nordland,nordland_seq,oxford1")
     config.sequence_lengths = (3, 5, 10, 15)
     assert list(_runs(config)) == [("nordland", "nordland", 5)] + [
         (f"{name}@{n}", name, n) for name in ("nordland_seq", "oxford1") for n in (3, 5, 10, 15)]

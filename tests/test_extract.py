@@ -16,7 +16,7 @@ def test_sequence_features_equal_a_direct_forward(tmp_path, fixtures_dir):
     paths = [tmp_path / f"street_{i:02d}.png" for i in range(3)]
     for i, path in enumerate(paths):
         cv2.imwrite(str(path), render(street, 20.0 + 3 * i, CONDITIONS["day"], (28, 42))[..., ::-1])
-    assert extract_main([*map(str, paths), "--checkpoint", str(checkpoint), "--size", "28x42", "--layers", "all",
+    assert extract_main([*map(str, paths), "--checkpoint", str(checkpoint), "--image-size", "28x42", "--layers", "all",
                          "--out", str(tmp_path / "features.npz")]) == 0
     saved = np.load(tmp_path / "features.npz")
     frames = np.stack([load_image(p, (28, 42)) for p in paths])
@@ -37,12 +37,12 @@ def test_extract_separate_frames_and_bad_files(tmp_path, fixtures_dir, capsys):
     out = tmp_path / "f.npz"
     checkpoint = str(fixtures_dir / "vggt_tiny.safetensors")
     assert extract_main([str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--checkpoint", checkpoint,
-                         "--size", "28x28", "--separate", "--out", str(out)]) == 0
+                         "--image-size", "28x28", "--separate", "--out", str(out)]) == 0
     cls = np.load(out)["dino_cls"]
     assert cls.shape == (2, 1, 64)
     np.testing.assert_allclose(cls[0], cls[1], atol=1e-6)  # identical files, independent sequences
 
     (tmp_path / "broken.png").write_bytes(b"not an image")
-    assert extract_main([str(tmp_path / "broken.png"), "--checkpoint", checkpoint, "--size", "28x28",
+    assert extract_main([str(tmp_path / "broken.png"), "--checkpoint", checkpoint, "--image-size", "28x28",
                          "--out", str(out)]) == 1
     assert "broken.png: not a decodable image" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset
+from unipr3d_jax import init_unipr3d, tiny_unipr3d
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.data.sequences import anchor_first
@@ -14,17 +14,15 @@ from unipr3d_jax.data.synthetic import write_msls
 from unipr3d_jax.evaluation import evaluate_places, score
 from unipr3d_jax.inference import Describer, loaded_batches, plan_batches, plan_frame_cache
 from unipr3d_jax.retrieval import resident_search, search
-from unipr3d_jax.search import make_items
+from unipr3d_jax.place_index import make_items
 from unipr3d_jax.sharding import make_mesh
 
-HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32, token_mid_dim=16,
-                   token_post_hidden_dim=16, token_dim=16)
 H, W = 42, 56
 
 
 @pytest.fixture(scope="module")
 def model_and_variables():
-    return init_unipr3d(UniPR3DConfig(preset("tiny"), HEADS), jax.random.key(0))
+    return init_unipr3d(tiny_unipr3d(lora_rank=0), jax.random.key(0))
 
 
 class Frames:

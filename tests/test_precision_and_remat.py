@@ -6,17 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
+from unipr3d_jax.config import tiny_unipr3d
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 
-HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_dim=32, token_mid_dim=16,
-                   token_post_hidden_dim=16, token_dim=16)
 
 
 def _random_model(depth: int, seed: int):
     """(config, variables, images) of a random tiny model with `depth` layer pairs."""
-    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=depth, dino_depth=1,
-                                  lora_rank=4), HEADS)
+    config = tiny_unipr3d(embed_dim=32, num_heads=2, dino_num_heads=2, depth=depth, dino_depth=1, lora_alpha=16.0)
     _, variables = init_unipr3d(config, jax.random.key(seed))
     # Non-zero adapters, so the LoRA path is exercised too.
     variables["lora"] = jax.tree.map(lambda a: jax.random.normal(jax.random.key(seed + 1), a.shape) * 0.1,
@@ -31,7 +28,7 @@ def setup():
 
 
 def _variant(config, **changes):
-    return UniPR3D(UniPR3DConfig(config.backbone.replace(**changes), config.heads))
+    return UniPR3D(config.replace(**changes))
 
 
 def test_bfloat16_compute_stays_close_to_float32(setup):

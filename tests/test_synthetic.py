@@ -39,7 +39,7 @@ def _thumbnail(path):
 
 def test_vg_world_is_learnable(tmp_path):
     """Even 10x8 thumbnails retrieve the right place across conditions far above chance."""
-    assert main([str(tmp_path / "vg"), "--format", "vg", "--size", "42x56", "--workers", "1"]) == 0
+    assert main([str(tmp_path / "vg"), "--format", "vg", "--image-size", "42x56", "--workers", "1"]) == 0
     places = vg_places(tmp_path / "vg")
     database = np.stack([_thumbnail(places.root / p) for (p,) in places.database])
     queries = np.stack([_thumbnail(places.root / p) for (p,) in places.queries])

@@ -7,14 +7,12 @@ import numpy as np
 import pytest
 from ml_collections import ConfigDict
 
-from unipr3d_jax.config import HeadConfig, UniPR3DConfig, preset
+from unipr3d_jax.config import tiny_unipr3d
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, trainable_paths
 from unipr3d_jax.sharding import global_batch, make_mesh, put_on_mesh
 from unipr3d_jax.training.step import compile_train_step, loss_function, new_state
 
-HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=24, token_hidden_dim=32, token_mid_dim=16,
-                   token_post_hidden_dim=16, token_dim=16)
 # A large eps: Adam divides by sqrt(v), which would blow the rounding noise of near-zero gradients up to +-lr.
 OPTIMIZER = ConfigDict(dict(learning_rate=1e-2, weight_decay=1e-2, b1=0.9, b2=0.999, eps=0.1, schedule="linear",
                             end_factor=0.2, decay_steps=10, warmup_epochs=0.5, total_steps=0))
@@ -23,8 +21,8 @@ TRIPLET = ConfigDict(dict(name="semi_hard_triplet", margin=0.1))
 
 @pytest.fixture(scope="module")
 def setup():
-    config = UniPR3DConfig(preset("tiny", embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1,
-                                  lora_rank=2), HEADS)
+    config = tiny_unipr3d(embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1, lora_rank=2,
+                          lora_alpha=16.0)
     _, variables = init_unipr3d(config, jax.random.key(0))
     model = UniPR3D(config)
     # 8 queries, each [query, 2 positives, 1 negative], sequences of 2 frames of 28x42.

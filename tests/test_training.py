@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from unipr3d_jax import load_unipr3d
+from unipr3d_jax import load_backbone, load_unipr3d
+from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
 from unipr3d_jax.training.checkpoints import TrainCheckpoints
 from unipr3d_jax.training.loop import Run
@@ -26,12 +27,7 @@ SIZE = (56, 70)
 
 
 def _load_config(path: str, variant: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("config_file", REPO / path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config(variant)
+    return load_config_file(f"{REPO / path}:{variant}")
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +116,8 @@ def test_sigterm_saves_and_stops(world, tmp_path):
 
 def test_two_stage_training_with_cached_mining_learns(world, tmp_path):
     config = _load_config("configs/seq5.py", "tiny,two_stage,cached_mining")
-    config.model.backbone.depth = config.model.backbone.dino_depth = 1
+    # Half the tiny preset's width: this world and 30 steps were tuned for it.
+    config.model.backbone.update(embed_dim=32, num_heads=2, dino_num_heads=2, depth=1, dino_depth=1)
     config.data.root = str(world / "msls")
     config.data.cities = ("trondheim",)
     config.data.queries_per_epoch = 12  # 6 micro-batches of 2 per epoch
@@ -204,6 +201,8 @@ def test_released_config_without_data_fails_fast_naming_the_key(tmp_path):
     (lambda c: setattr(c.mesh, "model", 3), "mesh.model"),
     (lambda c: setattr(c.validation, "data_root", "/nonexistent"), "validation.data_root"),
     (lambda c: setattr(c.loss, "name", "contrastive"), "loss.name"),
+    (lambda c: setattr(c.model.backbone, "remat", "sometimes"), "model.backbone.remat"),
+    (lambda c: setattr(c.model.heads, "num_clusters", 0), "model.heads.num_clusters"),
 ])
 def test_config_errors_name_the_key_to_fix(tmp_path, change, key):
     config = _load_config("configs/seq5.py", "")
@@ -216,3 +215,19 @@ def test_config_errors_name_the_key_to_fix(tmp_path, change, key):
     change(config)
     with pytest.raises(ValueError, match=f"config.{key}"):
         check_config(config, device_count=8)
+
+
+def test_a_run_starts_from_converted_weights_of_its_sizes_only(fixtures_dir):
+    from unipr3d_jax.training.settings import ConfigError
+
+    config = _load_config("configs/seq5.py", "tiny")  # the tiny preset has the PyTorch fixture's sizes
+    config.init.backbone = str(fixtures_dir / "vggt_tiny.safetensors")
+    model, variables = initial_model(config, jax.random.PRNGKey(0))
+    _, backbone = load_backbone(config.init.backbone)
+    ours = traverse_util.flatten_dict(variables["params"]["aggregator"])
+    for path, value in traverse_util.flatten_dict(backbone["params"]).items():
+        np.testing.assert_array_equal(ours[path], value)
+    assert model.backbone.lora_rank == 4 and "lora" in variables
+    config.model.backbone.dino_num_heads = 2
+    with pytest.raises(ConfigError, match=r"dino_num_heads 4 \(config: 2\)"):
+        initial_model(config, jax.random.PRNGKey(0))

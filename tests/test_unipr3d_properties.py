@@ -5,12 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, merge_lora, preset
+from unipr3d_jax import init_unipr3d, merge_lora, tiny_unipr3d
 from unipr3d_jax.heads import SaladHead
 
-HEADS = HeadConfig(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32, token_mid_dim=16,
-                   token_post_hidden_dim=16, token_dim=16)
-CONFIG = UniPR3DConfig(preset("tiny", lora_rank=4, lora_alpha=8.0, lora_dropout=0.1), HEADS)
+CONFIG = tiny_unipr3d()
+HEADS = CONFIG.heads
 H, W = 42, 56  # 3 x 4 = 12 patches per frame, more than the 8 clusters
 OT = HEADS.num_clusters * HEADS.cluster_dim
 

@@ -11,7 +11,6 @@ and resumes (or reuses) the training run.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import shutil
@@ -21,6 +20,8 @@ from pathlib import Path
 
 import jax
 
+from unipr3d_jax.cli import image_size
+from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data import msls, synthetic
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
@@ -28,13 +29,6 @@ from unipr3d_jax.inference import Describer
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
 TABLE_KS = (1, 5, 10)
-
-
-def load_config(path: Path):
-    spec = importlib.util.spec_from_file_location("demo_config", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config()
 
 
 def ensure_world(root: Path, train_cities, train_frames: int, val_frames: int, render_hw, workers: int) -> None:
@@ -78,7 +72,8 @@ def main(argv=None) -> int:
     parser.add_argument("--workdir", type=Path, default=Path("runs/demo"))
     parser.add_argument("--train-frames", type=int, default=40, help="frames per traversal of a training city")
     parser.add_argument("--val-frames", type=int, default=120, help="frames per traversal of a validation city")
-    parser.add_argument("--render-size", default="112x140", help="HxW of the generated images")
+    parser.add_argument("--world-image-size", type=image_size, default=(112, 140), metavar="HxW",
+                        help="height x width of the generated world's images (default 112x140)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="rendering processes")
     args = parser.parse_args(argv)
     from unipr3d_jax import load_unipr3d
@@ -88,17 +83,16 @@ def main(argv=None) -> int:
 
     start = time.perf_counter()
     world = args.workdir / "world"
-    config = load_config(args.config)
+    config = load_config_file(args.config)
     config.workdir = str(args.workdir / "train")
     config.data.root = str(world / "msls")
-    render_hw = tuple(int(v) for v in args.render_size.split("x"))
-    ensure_world(world / "msls", tuple(config.data.cities), args.train_frames, args.val_frames, render_hw,
+    ensure_world(world / "msls", tuple(config.data.cities), args.train_frames, args.val_frames, args.world_image_size,
                  args.workers)
     size_hw, batch = tuple(config.data.image_size), config.validation.batch_size
 
     print("[1/3] evaluating the untrained model")
-    mc, variables = initial_model(config, jax.random.PRNGKey(config.seed + 1))  # what training starts from
-    before = recalls(UniPR3D(mc), variables, world, size_hw, batch)
+    model_config, variables = initial_model(config, jax.random.PRNGKey(config.seed + 1))  # what training starts from
+    before = recalls(UniPR3D(model_config), variables, world, size_hw, batch)
     print("[2/3] training")
     exported = Path(config.workdir) / "model"
     if not exported.is_dir():

@@ -26,7 +26,9 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
                     search_mode: str = "stream") -> dict | None:
     """Database pass, query pass, search and Recall@k of one evaluation set. Every process takes part in the
     passes; process 0 searches and returns the outcome of `score` (the others None). `store_path`: the database
-    descriptors go to that memory-mapped file instead of host memory."""
+    descriptors go to that memory-mapped file instead of host memory. Every image is checked to exist first, so a
+    missing one fails before minutes of describing."""
+    places.check_files()
     load = LoadFrames(places.root, tuple(size_hw))
     database = describer(places.database, load, desc=f"{places.name} database", store_path=store_path,
                          store_dtype=store_dtype)

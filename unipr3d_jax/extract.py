@@ -1,6 +1,6 @@
 """Backbone features for image files.
 
-    python -m unipr3d_jax.extract --checkpoint CKPT --size 392x518 --out features.npz frame0.png frame1.png ...
+    python -m unipr3d_jax.extract --checkpoint CKPT --image-size 392x518 --out features.npz frame0.png frame1.png ...
 
 The images form one sequence (first file = anchor frame) unless --separate is given, in which case each image is its
 own single-frame sequence. The .npz holds dino_cls, dino_registers, dino_patches and the requested `layers`.
@@ -15,17 +15,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from unipr3d_jax.cli import add_image_size
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.images import check_image_range
 from unipr3d_jax.weights import load_backbone
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        height, width = (int(v) for v in text.lower().split("x"))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--size must look like 392x518 (height x width), got {text!r}") from error
-    return height, width
 
 
 def parse_layers(text: str):
@@ -48,13 +41,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.extract", description=__doc__.split("\n")[0])
     parser.add_argument("images", nargs="+", type=Path, help="image files (frames of one sequence, in order)")
     parser.add_argument("--checkpoint", required=True, help="VGGT checkpoint file or converted directory")
-    parser.add_argument("--size", type=parse_size, default=(392, 518), help="HxW, multiples of 14 (default 392x518)")
+    add_image_size(parser, (392, 518))
     parser.add_argument("--layers", type=parse_layers, default=None, help="'last' (default), 'all' or 0,-1,...")
     parser.add_argument("--separate", action="store_true", help="treat every image as its own sequence")
     parser.add_argument("--out", type=Path, required=True, help="output .npz")
     args = parser.parse_args(argv)
     try:
-        frames = np.stack([load_image(p, args.size) for p in args.images])
+        frames = np.stack([load_image(p, args.image_size) for p in args.images])
         images = frames[:, None] if args.separate else frames[None]
         model, variables = load_backbone(args.checkpoint)
         features = extract_features(model, variables, images, args.layers)

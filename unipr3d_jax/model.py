@@ -1,8 +1,9 @@
 """UniPR-3D: one place descriptor for an image or a sequence of images.
 
-The VGGT backbone encodes the frames; the 3D ("geo") head pools the last aggregator layer (registers and patches)
-and the 2D ("dino") head pools the DINOv2 outputs (class token, registers, patches). The descriptor is
-[geo patch OT | geo registers | dino patch OT | dino class | dino registers], not renormalised as a whole.
+The VGGT backbone encodes the frames; the 3D head pools the last aggregator layer (registers and patches) and the
+2D head pools the DINOv2 outputs (class token, registers, patches). The descriptor is
+[3D patch OT | 3D registers | 2D patch OT | 2D class | 2D registers], not renormalised as a whole. The heads'
+parameters keep the reference's names: geo_salad_head (3D) and dino_salad_head (2D).
 """
 
 from __future__ import annotations
@@ -62,12 +63,13 @@ class UniPR3D(nn.Module):
         if frame_mask is not None:
             images = jnp.where(frame_mask[:, :, None, None, None], images, jnp.zeros((), images.dtype))
         out = VGGTBackbone(c.backbone, name="aggregator")(images, frame_mask, deterministic=deterministic, dino=dino)
-        dino_tokens = jnp.concatenate([out["dino_cls"][:, :, None], out["dino_registers"], out["dino_patches"]],
-                                      axis=2)
+        tokens_2d = jnp.concatenate([out["dino_cls"][:, :, None], out["dino_registers"], out["dino_patches"]],
+                                    axis=2)
         head = functools.partial(SaladHead, c.heads, out["patch_start_idx"])
-        geo = head(use_first_token=False, name="geo_salad_head")(out["layers"][-1], frame_mask, deterministic)
-        dino = head(use_first_token=True, name="dino_salad_head")(dino_tokens, frame_mask, deterministic)
-        descriptor = jnp.concatenate([geo, dino], axis=-1)
+        descriptor_3d = head(use_first_token=False, name="geo_salad_head")(out["layers"][-1], frame_mask,
+                                                                           deterministic)
+        descriptor_2d = head(use_first_token=True, name="dino_salad_head")(tokens_2d, frame_mask, deterministic)
+        descriptor = jnp.concatenate([descriptor_3d, descriptor_2d], axis=-1)
         if frame_mask is not None:
             descriptor = jnp.where(frame_mask[:, :1], descriptor, jnp.nan)
         return descriptor

@@ -40,15 +40,14 @@ def write_msls_folder(folder: Path, rows: list[dict], seed: int, with_positions:
     return keys
 
 
-def msls_rows(sequences: list[tuple[str, list[int], list[tuple[float, float]]]], pano=(), not_all=(),
-              night=(), sideways=()) -> list[dict]:
+def msls_rows(sequences: list[tuple[str, list[int], list[tuple[float, float]]]], pano=(), not_all=()) -> list[dict]:
     """Rows from (sequence key, frame numbers, positions); flags are sets of row positions."""
     rows = []
     for sequence, frames, positions in sequences:
         for frame, (x, y) in zip(frames, positions):
             i = len(rows)
-            rows.append(dict(sequence=sequence, frame=frame, x=x, y=y, pano=i in pano, night=i in night,
-                             view="Sideways" if i in sideways else "Forward", all=i not in not_all))
+            rows.append(dict(sequence=sequence, frame=frame, x=x, y=y, pano=i in pano, night=False,
+                             view="Forward", all=i not in not_all))
     return rows
 
 

@@ -38,8 +38,6 @@ class MSLSFolder:
     subtask: list[bool]
     xy: np.ndarray | None
     pano: list[bool] | None
-    night: list[bool] | None
-    sideways: list[bool] | None
 
     def path(self, row: int) -> str:
         return f"{self.relative}/images/{self.keys[row]}.jpg"
@@ -51,7 +49,7 @@ def read_folder(root: Path, relative: str, subtask: str = "all", with_positions:
     tables = {"seq_info.csv": seq, "subtask_index.csv": read_csv(folder / "subtask_index.csv", ("key", subtask))}
     if with_positions:
         tables["postprocessed.csv"] = read_csv(folder / "postprocessed.csv", (
-            "key", "easting", "northing", "night", "view_direction"))
+            "key", "easting", "northing"))
         tables["raw.csv"] = read_csv(folder / "raw.csv", ("key", "pano"))
     for name, table in tables.items():
         if table["key"] != seq["key"]:
@@ -60,14 +58,12 @@ def read_folder(root: Path, relative: str, subtask: str = "all", with_positions:
     fields = dict(relative=relative, keys=seq["key"], sequence_keys=seq["sequence_key"],
                   frame_numbers=as_numbers(seq["frame_number"], folder / "seq_info.csv", "frame_number", int),
                   subtask=as_bool(tables["subtask_index.csv"][subtask], folder / "subtask_index.csv", subtask),
-                  xy=None, pano=None, night=None, sideways=None)
+                  xy=None, pano=None)
     if with_positions:
         post, path = tables["postprocessed.csv"], folder / "postprocessed.csv"
         fields.update(xy=np.stack([as_numbers(post["easting"], path, "easting"),
                                    as_numbers(post["northing"], path, "northing")], axis=1),
-                      pano=as_bool(tables["raw.csv"]["pano"], folder / "raw.csv", "pano"),
-                      night=as_bool(post["night"], path, "night"),
-                      sideways=[v == "Sideways" for v in post["view_direction"]])
+                      pano=as_bool(tables["raw.csv"]["pano"], folder / "raw.csv", "pano"))
     missing = [fields["keys"][i] for i in range(len(fields["keys"]))
                if not (folder / "images" / f"{fields['keys'][i]}.jpg").is_file()]
     if missing:
@@ -91,25 +87,20 @@ class _Side:
     items: list[tuple[str, ...]]  # anchor-first frame paths
     frames: list[list[int]]  # rows (offset over cities) of each window, in time order
     xy: np.ndarray | None  # per row
-    night: list[bool]  # per window: any frame at night
-    sideways: list[bool]  # per window: any frame looking sideways
 
 
 def _gather(root: Path, cities, split: str, side: str, length: int, subtask: str, exclude_panos: bool) -> _Side:
-    items, frames, xy, night, sideways, offset = [], [], [], [], [], 0
+    items, frames, xy, offset = [], [], [], 0
     with_positions = split == "train_val"
     for city in cities:
         folder = read_folder(root, f"{split}/{city}/{side}", subtask, with_positions)
         for rows in folder_windows(folder, length, exclude_panos):
             items.append(tuple(folder.path(r) for r in anchor_first(rows)))
             frames.append([offset + r for r in rows])
-            if with_positions:
-                night.append(any(folder.night[r] for r in rows))
-                sideways.append(any(folder.sideways[r] for r in rows))
         if with_positions:
             xy.append(folder.xy)
         offset += len(folder.keys)
-    return _Side(items, frames, np.concatenate(xy) if xy else None, night, sideways)
+    return _Side(items, frames, np.concatenate(xy) if xy else None)
 
 
 def database_items(root, cities, split: str, length: int = 1, subtask: str = "all",
@@ -151,7 +142,6 @@ class SequenceTrainingSet:
 
     places: PlaceSet
     non_negatives: tuple[np.ndarray, ...]
-    weights: np.ndarray  # the reference's query sampling weights (boosts for night and sideways sequences)
 
 
 def msls_training_set(root, cities=TRAIN_CITIES, length: int = 5, positive_radius: float = 10.0,
@@ -166,12 +156,6 @@ def msls_training_set(root, cities=TRAIN_CITIES, length: int = 5, positive_radiu
     positives = lax_sequence_positives(db.frames, q.frames, db.xy, q.xy, positive_radius)
     non_negatives = lax_sequence_positives(db.frames, q.frames, db.xy, q.xy, negative_radius)
     keep = [i for i, p in enumerate(positives) if p.size]
-    night, sideways = np.asarray(q.night)[keep], np.asarray(q.sideways)[keep]
-    weights = np.ones(len(keep))
-    if night.any():
-        weights += night * len(keep) / night.sum()
-    if sideways.any():
-        weights += sideways * len(keep) / sideways.sum()
     places = PlaceSet(f"msls_train_L{length}", root, tuple(db.items), tuple(q.items[i] for i in keep),
                       tuple(positives[i] for i in keep))
-    return SequenceTrainingSet(places, tuple(non_negatives[i] for i in keep), weights)
+    return SequenceTrainingSet(places, tuple(non_negatives[i] for i in keep))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -41,20 +42,17 @@ class PlaceSet:
         if len(lengths) > 1:
             raise DatasetError(f"{self.name}: items of different lengths {sorted(lengths)}")
 
-    @property
-    def sequence_length(self) -> int:
-        return len(self.database[0]) if self.database else 0
-
     def check_files(self) -> None:
-        """Raises naming every referenced image that is missing or outside the root."""
-        root = self.root.resolve()
+        """Raises naming every referenced image that is missing or whose name leaves the root. Names are checked as
+        written (`..` and absolute paths refused); symbolic links inside the root are followed on purpose, since
+        large datasets are often linked in from other disks."""
         bad = []
         for item in self.database + self.queries:
             for relative in item:
-                path = (root / relative).resolve()
-                if not path.is_relative_to(root):
-                    bad.append(f"{relative} (outside {root})")
-                elif not path.is_file():
+                normal = os.path.normpath(relative)
+                if os.path.isabs(normal) or normal == ".." or normal.startswith(".." + os.sep):
+                    bad.append(f"{relative} (outside the root)")
+                elif not (self.root / normal).is_file():
                     bad.append(f"{relative} (missing)")
         if bad:
-            raise DatasetError(f"{self.name}: {len(bad)} image(s) under {root} cannot be used: {bad[:10]}")
+            raise DatasetError(f"{self.name}: {len(bad)} image(s) under {self.root} cannot be used: {bad[:10]}")

@@ -1,6 +1,6 @@
 """A generated street world written in the real dataset formats, for demos and tests of the whole pipeline.
 
-    python -m unipr3d_jax.data.synthetic OUT --format msls|gsv_cities|vg [--size 392x518]
+    python -m unipr3d_jax.data.synthetic OUT --format msls|gsv_cities|vg [--image-size 392x518]
 
 Each city is a straight street between two rows of buildings, ray-cast in perspective: facades with their own
 colours, window grids, shop signs and cornices, a road with lane markings, sidewalks and sky. The same street is
@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from unipr3d_jax.cli import add_image_size
 
 STREET_HALF_WIDTH = 9.0  # facade to street centre, metres
 SIDEWALK = 3.0
@@ -298,16 +300,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.data.synthetic", description=__doc__.split("\n")[0])
     parser.add_argument("out", type=Path)
     parser.add_argument("--format", choices=["msls", "gsv_cities", "vg"], required=True)
-    parser.add_argument("--size", default="392x518", help="HxW of the rendered images")
+    add_image_size(parser, (392, 518), "rendered images'")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
-    size_hw = tuple(int(v) for v in args.size.split("x"))
     if args.out.exists() and any(args.out.iterdir()):
         print(f"error: {args.out} exists and is not empty", file=sys.stderr)
         return 1
     writer = {"msls": write_msls, "gsv_cities": write_gsv_cities, "vg": write_vg}[args.format]
-    writer(args.out, size_hw=size_hw, seed=args.seed, workers=args.workers)
+    writer(args.out, size_hw=args.image_size, seed=args.seed, workers=args.workers)
     print(f"wrote a {args.format} street world to {args.out}")
     return 0
 

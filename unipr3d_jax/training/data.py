@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from unipr3d_jax.data import gsv_cities, msls
-from unipr3d_jax.data.pipelines import gsv_batches, msls_tuples, to_iterator
+from unipr3d_jax.data.pipelines import gsv_batches, msls_tuples, shard_for_process, to_iterator
 
 KINDS = ("msls", "gsv_cities")
 
@@ -77,5 +77,5 @@ class TrainingData:
         if not isinstance(batches, grain.MapDataset):
             raise ValueError("data.on_bad_image='skip' is not supported with several processes (their batch "
                              "counts would diverge); use 'raise'")
-        return batches[jax.process_index()::jax.process_count()]
+        return shard_for_process(batches)
 

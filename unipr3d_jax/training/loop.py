@@ -104,30 +104,30 @@ class Run:
         latest = self.checkpoints.latest_step()
         model_config_path = self.workdir / MODEL_CONFIG_FILE
         if latest is None:
-            mc, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
+            model_config, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
             if jax.process_index() == 0:
-                model_config_path.write_text(config_to_json(mc) + "\n")
+                model_config_path.write_text(config_to_json(model_config) + "\n")
             stage = self.stages[0]
             optimizer, _ = self._optimizer(stage)
             paths = trainable_paths(variables, stage.trainable)
             state = put_on_mesh(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
-            return mc, state, {"epoch": 0, "iterator": None, "mined": None}
+            return model_config, state, {"epoch": 0, "iterator": None, "mined": None}
         return self.restore(latest)
 
     def restore(self, step: int):
         """(model config, state, data position) of this run's checkpoint at `step`."""
         model_config_path = self.workdir / MODEL_CONFIG_FILE
-        mc = config_from_json(model_config_path)
+        model_config = config_from_json(model_config_path)
         stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
-        abstract_vars = jax.eval_shape(lambda: init_unipr3d(mc, jax.random.PRNGKey(0))[1])
+        abstract_vars = jax.eval_shape(lambda: init_unipr3d(model_config, jax.random.PRNGKey(0))[1])
         paths = trainable_paths(abstract_vars, stage.trainable)
         like = jax.eval_shape(lambda: new_state(abstract_vars, optimizer, paths, 0))
         like = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), like,
                             tree_sharding(self.mesh, like))
         state, position = self.checkpoints.restore(step, like)
         _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
-        return mc, state, position
+        return model_config, state, position
 
     def _enter_stage(self, state: TrainState, stage: Stage, model):
         optimizer, schedule = self._optimizer(stage)
@@ -141,8 +141,8 @@ class Run:
 
     # --- loop --------------------------------------------------------------------------------------------------
     def run(self) -> dict:
-        mc, state, position = self._start()
-        model = UniPR3D(mc)
+        model_config, state, position = self._start()
+        model = UniPR3D(model_config)
         step = int(state.step)
         stop = StopRequest()
         stage = next((s for s in self.stages if s.start <= step < s.end), self.stages[-1])
@@ -179,7 +179,7 @@ class Run:
             stop.restore_handlers()
         if status == FINISHED:
             self._validate(model, state, step)
-            self._export(mc, state)
+            self._export(model_config, state)
         return {"status": status, "step": step, "skipped": int(state.skipped), "state": state, "model": model}
 
     def _report(self, step: int, metrics: dict, seconds: float, schedule, skipped: int, bar) -> None:
@@ -231,7 +231,7 @@ class Run:
                 f"{streak} consecutive micro-batches had a non-finite loss or gradients (more than "
                 f"max_bad_steps={self.config.max_bad_steps}); stopped at step {step} without saving. The last "
                 f"checkpoint ({self.checkpoints.latest_step()}) is intact: lower optimizer.learning_rate, try "
-                "model.compute_dtype='float32', or check the data")
+                "model.backbone.compute_dtype='float32', or check the data")
 
     def _validation_due(self, step: int) -> bool:
         every = self.config.validation.every_steps or self.data.steps_per_epoch  # 0: every epoch
@@ -254,14 +254,14 @@ class Run:
         self.checkpoints.close()
         self.log.close()
 
-    def _export(self, mc: UniPR3DConfig, state: TrainState) -> None:
+    def _export(self, model_config: UniPR3DConfig, state: TrainState) -> None:
         variables = jax.device_get(state.variables) if jax.process_count() == 1 else (
             multihost_utils.process_allgather(state.variables, tiled=True))  # every process takes part
         if jax.process_index() != 0:
             return
         target = self.workdir / "model"
         shutil.rmtree(target, ignore_errors=True)
-        write_model_dir(target, mc, variables, {"trained_by": "unipr3d_jax train.py", "step": int(state.step),
+        write_model_dir(target, model_config, variables, {"trained_by": "unipr3d_jax train.py", "step": int(state.step),
                                                 "workdir": str(self.workdir)})
 
 

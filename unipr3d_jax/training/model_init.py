@@ -5,21 +5,26 @@ from __future__ import annotations
 
 from flax import traverse_util
 
-from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig, preset
+from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
 from unipr3d_jax.model import init_unipr3d
 from unipr3d_jax.training.optimizer import HEADS
+from unipr3d_jax.training.settings import ConfigError, model_from_section
 from unipr3d_jax.weights import load_backbone, load_unipr3d
 
 
-def model_config(config, backbone: BackboneConfig | None = None) -> UniPR3DConfig:
-    """The training model: the given backbone's sizes (or the config's preset), with the config's LoRA and
-    compute settings."""
-    m = config.model
-    base = backbone if backbone is not None else preset(m.size, **m.backbone.to_dict())
-    base = base.replace(lora_rank=m.lora_rank, lora_alpha=m.lora_alpha, lora_dropout=m.lora_dropout,
-                        compute_dtype=m.compute_dtype, remat=m.remat, scan_layers=m.scan_layers,
-                        attention_implementation=m.attention_implementation or None)
-    return UniPR3DConfig(base, HeadConfig.from_dict(m.heads.to_dict(), "config.model.heads"))
+# Backbone fields that weights do not fix: how the model computes, and the LoRA adapters training adds.
+_NOT_IN_WEIGHTS = {"attention_implementation", "compute_dtype", "remat", "scan_layers", "lora_rank", "lora_alpha",
+                   "lora_dropout"}
+
+
+def check_backbone_fits(model: UniPR3DConfig, weights: BackboneConfig, source: str) -> None:
+    """The weights' sizes must be the config's: a run trains the model its config describes."""
+    ours, theirs = model.backbone.to_dict(), weights.to_dict()
+    differ = sorted(k for k in ours if k not in _NOT_IN_WEIGHTS and ours[k] != theirs[k])
+    if differ:
+        raise ConfigError(f"init.backbone={source} has other sizes than config.model.backbone: " + ", ".join(
+            f"{k} {theirs[k]!r} (config: {ours[k]!r})" for k in differ) + "; set config.model.backbone to the "
+            "weights' sizes (their config.json)")
 
 
 def _replace_subtree(variables: dict, loaded: dict, prefix: tuple, source: str) -> dict:
@@ -40,18 +45,15 @@ def _replace_subtree(variables: dict, loaded: dict, prefix: tuple, source: str) 
 def initial_model(config, rng) -> tuple[UniPR3DConfig, dict]:
     """(model config, variables) to start a run from, as config.init asks."""
     init = config.init
-    backbone_variables = None
-    backbone = None
+    model = model_from_section(config)
+    _, variables = init_unipr3d(model, rng)
     if init.backbone:
-        backbone_model, backbone_variables = load_backbone(init.backbone, scan_layers=config.model.scan_layers)
-        backbone = backbone_model.config
-    mc = model_config(config, backbone)
-    _, variables = init_unipr3d(mc, rng)
-    if backbone_variables is not None:
+        backbone, backbone_variables = load_backbone(init.backbone, scan_layers=model.backbone.scan_layers)
+        check_backbone_fits(model, backbone.config, init.backbone)
         variables = _replace_subtree(variables, {"params": {"aggregator": backbone_variables["params"]}},
                                      ("params", "aggregator"), f"init.backbone={init.backbone}")
     if init.heads:
         _, source = load_unipr3d(init.heads, stored_lora=init.stored_lora)
         for head in HEADS:
             variables = _replace_subtree(variables, source, ("params", head), f"init.heads={init.heads}")
-    return mc, variables
+    return model, variables

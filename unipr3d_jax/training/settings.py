@@ -3,13 +3,12 @@ recipe needs. `check_config` rejects a config that cannot run before anything is
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
-from ml_collections import ConfigDict
+from ml_collections import ConfigDict, config_dict
 
-from unipr3d_jax.config import COMPUTE_DTYPES, PRESETS, REMAT_POLICIES, HeadConfig
+from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, tiny_unipr3d
 from unipr3d_jax.data.registry import DATASETS, dataset_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS
@@ -34,13 +33,8 @@ def base_config() -> ConfigDict:
         kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
         negative_radius=25.0, num_positives=2, num_negatives=8, queries_per_epoch=4000, images_per_place=4,
         augment=True, workers=0, on_bad_image="raise"))
-    c.model = ConfigDict(dict(
-        size="vggt_1b",  # backbone preset for random init; weights in init.backbone fix the sizes instead
-        backbone=ConfigDict(),  # BackboneConfig field overrides of the preset (random init only)
-        lora_rank=8, lora_alpha=16.0, lora_dropout=0.1,
-        heads=ConfigDict(dataclasses.asdict(HeadConfig())),
-        compute_dtype="float32", remat="none", attention_implementation="",
-        scan_layers=False))  # the layer pairs as one scanned block (stacked parameters; faster compiles)
+    # The trained model, exactly the fields of UniPR3DConfig.to_dict(); weights in init.backbone must have these sizes.
+    c.model = model_section(UniPR3DConfig(BackboneConfig(lora_rank=8, lora_alpha=16.0, lora_dropout=0.1)))
     c.init = ConfigDict(dict(
         backbone="",  # converted VGGT directory or VGGT checkpoint: the aggregator (DINOv2 included)
         heads="",  # a UniPR-3D model (converted, released or exported by a run) whose heads start the training
@@ -67,6 +61,24 @@ def base_config() -> ConfigDict:
     return c
 
 
+def model_section(model: UniPR3DConfig) -> ConfigDict:
+    section = ConfigDict(model.to_dict())
+    # Typed, so that --config.model.backbone.attention_implementation=cudnn can set what defaults to None.
+    section.backbone.attention_implementation = config_dict.placeholder(str)
+    section.backbone.attention_implementation = model.backbone.attention_implementation
+    return section
+
+
+def model_from_section(config: ConfigDict) -> UniPR3DConfig:
+    """The UniPR3DConfig of `config.model`; a field the dataclasses refuse is a ConfigError naming its key."""
+    try:
+        return UniPR3DConfig.from_dict(config.model.to_dict(), "config.model")
+    except (TypeError, ValueError) as error:  # the dataclasses name their fields as BackboneConfig.<field>
+        message = str(error).replace("BackboneConfig.", "config.model.backbone.").replace("HeadConfig.",
+                                                                                          "config.model.heads.")
+        raise ConfigError(message) from error
+
+
 def apply_variants(config: ConfigDict, variant: str, variants: dict) -> ConfigDict:
     """Applies comma-separated named changes (the part after ':' in --config), in order."""
     for name in [v.strip() for v in variant.split(",") if v.strip()]:
@@ -90,12 +102,10 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
     if not 0 <= config.mesh.devices <= devices:
         _fail("mesh.devices", f"must be between 0 (all) and the {devices} devices, got {config.mesh.devices}")
     devices = config.mesh.devices or devices
-    d, m = config.data, config.model
+    d = config.data
     if d.kind not in KINDS:
         _fail("data.kind", f"must be one of {KINDS}, got {d.kind!r}")
-    if m.size not in PRESETS:
-        _fail("model.size", f"must be one of {sorted(PRESETS)}, got {m.size!r}")
-    patch = m.backbone.get("patch_size", 14)
+    patch = model_from_section(config).backbone.patch_size
     if len(d.image_size) != 2 or any(int(s) != s or s < patch or s % patch for s in d.image_size):
         _fail("data.image_size", f"must be (height, width), positive multiples of the patch size {patch}; "
                                  f"got {tuple(d.image_size)}")
@@ -116,10 +126,6 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
         _fail("data.num_negatives", "the triplet loss needs at least one positive and one negative per query")
     if config.optimizer.schedule not in SCHEDULES:
         _fail("optimizer.schedule", f"must be one of {SCHEDULES}, got {config.optimizer.schedule!r}")
-    if m.compute_dtype not in COMPUTE_DTYPES:
-        _fail("model.compute_dtype", f"must be one of {COMPUTE_DTYPES}, got {m.compute_dtype!r}")
-    if m.remat not in REMAT_POLICIES:
-        _fail("model.remat", f"must be one of {REMAT_POLICIES}, got {m.remat!r}")
     if not config.stages:
         _fail("stages", "needs at least one stage")
     for i, stage in enumerate(config.stages):
@@ -159,14 +165,10 @@ def check_paths(config: ConfigDict) -> None:
 
 
 def tiny_model(c: ConfigDict) -> None:
-    """A model small enough to train on a laptop CPU in minutes, with every part of the real one."""
-    c.model.size = "tiny"
-    c.model.backbone = ConfigDict(dict(embed_dim=32, num_heads=2, dino_num_heads=2, depth=2, dino_depth=2))
-    c.model.lora_rank = min(c.model.lora_rank, 4)
-    c.model.lora_alpha = 2.0 * c.model.lora_rank
-    c.model.heads = ConfigDict(dict(num_clusters=8, cluster_dim=16, hidden_dim=32, token_hidden_dim=32,
-                                    token_mid_dim=16, token_post_hidden_dim=16, token_dim=16, dropout=0.3,
-                                    sinkhorn_iters=3))
+    """The tiny preset (unipr3d_jax.config.tiny_unipr3d) on small images, trained from random weights; the recipe's
+    LoRA choice is kept (none stays none)."""
+    lora = c.model.backbone.lora_rank > 0
+    c.model = model_section(tiny_unipr3d() if lora else tiny_unipr3d(lora_rank=0))
     c.data.image_size = (56, 70)
     c.init.random = True
     c.checkpoint.every_steps = 20

@@ -5,7 +5,7 @@ import pytest
 
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
-from unipr3d_jax.search import main
+from unipr3d_jax.place_index import main
 
 SIZE = "70x112"
 
@@ -47,7 +47,7 @@ def test_build_append_query(setup, capsys):
 
     compiled = compilations()
     index = root / "index"
-    common = ["--index", str(index), "--checkpoint", str(root / "model"), "--size", SIZE]
+    common = ["--index", str(index), "--checkpoint", str(root / "model"), "--image-size", SIZE]
     assert main(["build", "--images", str(root / "walk1"), "--positions", str(root / "walk1.csv"), *common]) == 0
     assert main(["build", "--images", str(root / "walk2"), "--positions", str(root / "walk2.csv"), *common]) == 0
     assert "10 items (4 added)" in capsys.readouterr().out
@@ -67,17 +67,17 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     root = setup
     index = root / "index_seq"
     assert main(["build", "--images", str(root / "walk1"), "--index", str(index), "--checkpoint", str(root / "model"),
-                 "--size", SIZE, "--sequence-length", "3"]) == 0
+                 "--image-size", SIZE, "--sequence-length", "3"]) == 0
     capsys.readouterr()
     assert main(["build", "--images", str(root / "walk2"), "--index", str(index), "--checkpoint", str(root / "model"),
-                 "--size", SIZE]) == 1
+                 "--image-size", SIZE]) == 1
     error = capsys.readouterr().err
     assert "built with other settings" in error and "sequence_length" in error
     assert np.load(index / "descriptors.npy").shape == (4, 352)  # 6 frames, windows of 3
     # Windows reuse each frame's DINOv2 pass; the descriptors are those of describing each window on its own.
     from unipr3d_jax import load_unipr3d
     from unipr3d_jax.data.decode import load_image
-    from unipr3d_jax.search import make_items
+    from unipr3d_jax.place_index import make_items
 
     model, variables = load_unipr3d(root / "model")
     items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)

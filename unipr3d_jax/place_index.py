@@ -1,7 +1,7 @@
 """Place search over your own images or videos.
 
-    python -m unipr3d_jax.search build --images street/ --checkpoint converted/unipr3d --index my_index
-    python -m unipr3d_jax.search query --index my_index --images new_photos/ --visualize out/
+    python -m unipr3d_jax.place_index build --images street/ --checkpoint converted/unipr3d --index my_index
+    python -m unipr3d_jax.place_index query --index my_index --images new_photos/ --visualize out/
 
 An index holds the descriptors of its items (single images, or sliding windows of `--sequence-length` frames over an
 ordered folder or video, anchor frame first), the item paths, optional positions, and the identity of the model
@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from unipr3d_jax.cli import add_batch_size, add_image_size
 from unipr3d_jax.data.decode import read_rgb
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError
@@ -120,7 +121,7 @@ def build(args) -> int:
     index = Path(args.index)
     identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
                 "descriptor_dim": model.config.descriptor_dim, "sequence_length": args.sequence_length,
-                "size": list(args.size)}
+                "size": list(args.image_size)}
     meta_path = index / INDEX_FILE
     old = json.loads(meta_path.read_text()) if meta_path.is_file() else None
     if old is not None:
@@ -133,7 +134,7 @@ def build(args) -> int:
     frames = list_frames(Path(args.images), index / "frames", args.video_stride)
     positions = read_positions(Path(args.positions)) if args.positions else {}
     items = make_items(frames, args.sequence_length)
-    descriptors = describe(model, variables, items, args.size, args.batch)
+    descriptors = describe(model, variables, items, args.image_size, args.batch_size)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
         descriptors = np.concatenate([np.load(index / DESCRIPTORS_FILE), descriptors])
@@ -164,7 +165,7 @@ def query(args) -> int:
         return 1
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
-    descriptors = describe(model, variables, items, identity["size"], args.batch)
+    descriptors = describe(model, variables, items, identity["size"], args.batch_size)
     database = np.load(index / DESCRIPTORS_FILE, mmap_mode="r")
     k = min(args.top_k, len(database))
     distances, neighbours = search(descriptors, database, k)
@@ -202,7 +203,7 @@ def _grid(path: Path, item, neighbours, meta, here, radius: float) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.search", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.place_index", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     for name in ("build", "query"):
         sub = commands.add_parser(name)
@@ -210,11 +211,11 @@ def main(argv=None) -> int:
         sub.add_argument("--index", required=True, help="index directory")
         sub.add_argument("--positions", help="CSV name,x,y (metres) or name,lat,lon (degrees) per image name")
         sub.add_argument("--video-stride", type=int, default=10, help="keep every n-th video frame")
-        sub.add_argument("--batch", type=int, default=8)
+        add_batch_size(sub, 8)
         if name == "build":
             sub.add_argument("--checkpoint", required=True)
             sub.add_argument("--sequence-length", type=int, default=1)
-            sub.add_argument("--size", type=lambda s: tuple(int(v) for v in s.split("x")), default=(392, 518))
+            add_image_size(sub, (392, 518))
         else:
             sub.add_argument("--checkpoint", help="default: the one the index was built with")
             sub.add_argument("--top-k", type=int, default=5)

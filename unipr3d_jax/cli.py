@@ -1,0 +1,42 @@
+"""The command lines' shared vocabulary: one option name, format and parser for each thing they all take.
+
+    --image-size HxW    images fed to the model (config key image_size), e.g. 392x518
+    --batch-size N      items per batch (config key batch_size)
+    --checkpoint PATH   a model directory or a PyTorch checkpoint
+    --workdir DIR       where a command keeps what it writes
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """'392x518' -> (392, 518), both positive."""
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW (height x width) such as 392x518, got {text!r}") from None
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive height and width, got {text!r}")
+    return height, width
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def add_image_size(parser: argparse.ArgumentParser, default: tuple[int, int], what: str = "model input") -> None:
+    parser.add_argument("--image-size", type=image_size, default=default, metavar="HxW",
+                        help=f"{what} height x width (default {default[0]}x{default[1]})")
+
+
+def add_batch_size(parser: argparse.ArgumentParser, default: int) -> None:
+    parser.add_argument("--batch-size", type=positive_int, default=default, metavar="N",
+                        help=f"items per batch (default {default})")

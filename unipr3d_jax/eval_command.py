@@ -1,0 +1,100 @@
+"""Recall@k of a UniPR-3D model (or of precomputed descriptors) on the standard place-recognition benchmarks.
+
+    python eval.py --config configs/eval.py:msls_val,nordland --config.checkpoint=converted/unipr3d \
+        --config.data_root=/data --config.workdir=runs/eval
+    unipr3d-eval ...                 # the same, installed as a console script
+
+The `--config` file defaults to the repository's configs/eval.py.
+
+Every device describes the items; with --config.distributed.enabled=True (on every host, as for train.py) every
+process encodes its share and process 0 searches and writes the results.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from absl import app
+from ml_collections import config_flags
+
+from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
+from unipr3d_jax.evaluation import evaluate_places, format_table, save_results, score, write_challenge_submission
+from unipr3d_jax.inference import Describer
+from unipr3d_jax.sharding import initialize_distributed
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "eval.py"
+_CONFIG = config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "evaluation settings")
+
+
+def _runs(config):
+    """(result name, dataset name, sequence length) for every evaluation to run."""
+    for name in [n.strip() for n in config.datasets.split(",") if n.strip()]:
+        lengths = tuple(config.sequence_lengths) if name in SEQUENCE_DATASETS and config.sequence_lengths else (
+            config.sequence_length,)
+        for length in lengths:
+            yield (f"{name}@{length}" if len(lengths) > 1 else name), name, length
+
+
+def _describer(config):
+    if not config.checkpoint:
+        raise ValueError("set --config.checkpoint (a converted directory or a reference checkpoint), or "
+                         "--config.descriptors")
+    from unipr3d_jax import load_unipr3d
+
+    model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
+                                    compute_dtype=config.compute_dtype or None)
+    return Describer(model, variables, batch_size=config.batch_size, workers=config.workers)
+
+
+def run(config) -> dict:
+    """The evaluations of `config`; their metrics on process 0 (other processes return an empty dict)."""
+    initialize_distributed(config.distributed)
+    workdir = Path(config.workdir)
+    lead = jax.process_index() == 0
+    if lead:
+        workdir.mkdir(parents=True, exist_ok=True)
+    runs = list(_runs(config))
+    if config.descriptors:
+        if len(runs) != 1:
+            raise ValueError("--config.descriptors scores one dataset at a time")
+        with np.load(config.descriptors) as given:
+            precomputed = {"database": given["database"], "queries": given["queries"]}
+    else:
+        describer = _describer(config)
+    ks, top_k = tuple(config.ks), max(config.top_k, *config.ks)
+    results = {}
+    for result_name, name, length in runs:
+        start = time.perf_counter()
+        places = load_dataset(name, config.data_root, length)
+        if config.descriptors:
+            outcome = score(places, precomputed["database"], precomputed["queries"], ks, top_k, config.chunk_size,
+                            config.search_mode)
+        else:
+            outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k,
+                                      workdir / f"{result_name}_database.npy", np.dtype(config.store_dtype),
+                                      config.chunk_size, config.search_mode)
+        if not lead:
+            continue
+        np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
+                 distances=outcome["distances"])
+        if name == "msls_challenge":
+            write_challenge_submission(workdir / "msls_challenge_submission.txt", places, outcome["predictions"])
+        results[result_name] = dict(outcome["metrics"], seconds=time.perf_counter() - start)
+        save_results(workdir, results)  # after every dataset, so a long run keeps what it has
+    if lead:
+        print(format_table(results, ks))
+    return results
+
+
+def main(argv) -> int:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    run(_CONFIG.value)
+    return 0
+
+
+def console_main() -> None:
+    app.run(main)
