@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from unipr3d_jax import load_unipr3d
 from unipr3d_jax.config_files import load_config_file
@@ -34,6 +35,7 @@ def _brute_force_recall(database, queries, positives, ks):
     return {k: 100.0 * np.mean([np.isin(ranking[i, :k], p).any() for i, p in enumerate(positives)]) for k in ks}
 
 
+@pytest.mark.slow
 def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
     places = nordland("unused")
     rng = np.random.default_rng(0)
@@ -57,6 +59,7 @@ def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
                                   predictions)
 
 
+@pytest.mark.slow
 def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
     size = (70, 112)
     checkpoint = tmp_path / "model"
@@ -92,6 +95,7 @@ def test_challenge_submission_format(tmp_path):
     assert (tmp_path / "sub.txt").read_text() == "qA dbB dbA\n"
 
 
+@pytest.mark.slow
 def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
     size = (70, 112)
     checkpoint = tmp_path / "model"

@@ -47,6 +47,7 @@ def _windows(traversals, length=5):
     return [tuple(anchor_first(list(t[s:s + length]))) for t in traversals for s in range(len(t) - length + 1)]
 
 
+@pytest.mark.slow
 def test_single_images_on_eight_devices_equal_one_device(model_and_variables):
     model, variables = model_and_variables
     frames = Frames(11)

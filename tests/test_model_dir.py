@@ -6,9 +6,9 @@ import shutil
 import jax
 import numpy as np
 import pytest
+from flax import traverse_util
 
-from unipr3d_jax import load_unipr3d, tiny_unipr3d
-from unipr3d_jax.model import init_unipr3d
+from unipr3d_jax import load_unipr3d
 from unipr3d_jax.weights.model_dir import (
     CONFIG_FILE,
     FORMAT_VERSION,
@@ -28,17 +28,18 @@ def test_a_directory_written_before_versioning_gives_the_same_descriptors(fixtur
     np.testing.assert_array_equal(got, expected["descriptors"])
 
 
-def test_written_directories_carry_the_version_and_round_trip(tmp_path):
-    config = tiny_unipr3d()
-    _, variables = init_unipr3d(config, jax.random.key(3))
+def test_written_directories_carry_the_version_and_round_trip(tmp_path, fixtures_dir):
+    # In the stacked layout, unlike the fixture's.
+    model, variables = load_unipr3d(fixtures_dir / "model_dir_v0" / "unipr3d_tiny", scan_layers=True)
+    config, variables = model.config, jax.device_get(variables)
     target = write_model_dir(tmp_path / "model", config, variables, {"trained_by": "test"})
     stored = json.loads((target / CONFIG_FILE).read_text())
     assert stored["format_version"] == FORMAT_VERSION and stored["model"] == "unipr3d"
     assert json.loads((target / PROVENANCE_FILE).read_text()) == {"trained_by": "test"}
     model, loaded = load_unipr3d(target)
     assert model.config == config
-    images = np.random.default_rng(0).uniform(size=(1, 2, 42, 42, 3)).astype(np.float32)
-    np.testing.assert_array_equal(model.apply(loaded, images), model.apply(variables, images))
+    for path, value in traverse_util.flatten_dict(variables).items():
+        np.testing.assert_array_equal(traverse_util.flatten_dict(loaded)[path], value, err_msg="/".join(path))
 
 
 def test_a_newer_version_is_refused_naming_the_file(tmp_path, fixtures_dir):

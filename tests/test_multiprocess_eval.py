@@ -9,10 +9,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from fakes.network import free_port
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import write_msls
+
+pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).parent.parent
 SIZE = (42, 56)

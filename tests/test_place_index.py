@@ -63,6 +63,7 @@ def test_build_append_query(setup, capsys):
     assert compilations() - compiled <= 1
 
 
+@pytest.mark.slow
 def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir):
     root = setup
     index = root / "index_seq"

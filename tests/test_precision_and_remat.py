@@ -77,6 +77,7 @@ def three_pairs():
     return _random_model(depth=3, seed=3)
 
 
+@pytest.mark.slow
 def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
     from unipr3d_jax.backbone import VGGTBackbone
     from unipr3d_jax.weights.layer_stacking import stack_layers, unstack_layers
@@ -101,6 +102,7 @@ def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
         np.testing.assert_allclose(ours, reference, atol=1e-6, rtol=0)
 
 
+@pytest.mark.slow
 def test_scanned_and_rematerialised_gradients_equal_the_unrolled_ones(three_pairs):
     from unipr3d_jax.weights.layer_stacking import stack_layers
 

@@ -60,6 +60,7 @@ def one_device(setup):
     return _train(*setup, make_mesh(1, jax.devices()[:1]))  # 3 micro-batches: one update, one accumulated
 
 
+@pytest.mark.slow
 def test_eight_devices_give_the_one_device_parameters(setup, one_device):
     assert jax.device_count() == 8
     mesh = make_mesh(1)
@@ -73,6 +74,7 @@ def test_eight_devices_give_the_one_device_parameters(setup, one_device):
     assert float(jnp.abs(lora_b).max()) > 1e-4
 
 
+@pytest.mark.slow
 def test_parameter_sharding_over_a_model_axis_gives_the_same_parameters(setup, one_device):
     mesh = make_mesh(2)  # 4 copies of the batch split, each parameter split over 2 devices
     state, _ = _train(*setup, mesh)

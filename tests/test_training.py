@@ -70,6 +70,7 @@ def _largest_lora_b(state) -> float:
     return max(float(np.abs(v).max()) for p, v in flat.items() if p[-1] == "lora_B")
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_is_exact(world, tmp_path):
     straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     killed = _start(world, tmp_path / "resumed", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -101,6 +102,7 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
 
 
+@pytest.mark.slow
 def test_sigterm_saves_and_stops(world, tmp_path):
     run = _start(world, tmp_path, 200, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     checkpoints = tmp_path / "checkpoints"
@@ -114,6 +116,7 @@ def test_sigterm_saves_and_stops(world, tmp_path):
     assert not (tmp_path / "model").exists()  # not exported: the run is not finished
 
 
+@pytest.mark.slow
 def test_two_stage_training_with_cached_mining_learns(world, tmp_path):
     config = _load_config("configs/seq5.py", "tiny,two_stage,cached_mining")
     # Half the tiny preset's width: this world and 30 steps were tuned for it.
@@ -157,6 +160,7 @@ def test_two_stage_training_with_cached_mining_learns(world, tmp_path):
     assert (tmp_path / "run" / "tensorboard").is_dir() and (tmp_path / "run" / "config.json").is_file()
 
 
+@pytest.mark.slow
 def test_single_frame_recipe_trains_only_the_last_blocks_and_heads(world, tmp_path):
     config = _load_config("configs/single_gsv.py", "tiny")
     config.data.root = str(world / "gsv")

@@ -39,6 +39,7 @@ def _random_source(shapes, prefix=""):
                         {k: "float32" for k in keys}, object(), get, {"hyper_parameters": {"lora_alpha": 16}})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant, lora_rank", [("multi_frame_VGGTPR_LoRA", 8), ("single_frame_VGGTPR_Finetune", 0)])
 def test_full_size_released_layouts(fixtures_dir, variant, lora_rank):
     shapes, counts = _full_layout(fixtures_dir, variant)
