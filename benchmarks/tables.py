@@ -50,8 +50,9 @@ TABLES = {
         each(lambda r: [f"{r['tokens']:,}", r["implementation"], ms(r["ms"]), ms(r["torch_sdpa_ms"]),
                    ratio(r["jax_speedup"]), f"{r['xla_temp_gib']:.2f} GiB"])),
     "block-ops-vs-torch": (["block_ops_vs_torch"], ["operation", "JAX", "PyTorch", "JAX / PyTorch speed"],
-                           each(lambda r: [r["op"], ms(r["jax_ms"]), "-" if r["torch_ms"] is None else ms(r["torch_ms"]),
-                                      ratio(r["jax_speedup"])])),
+                           each(lambda r: [r["op"], ms(r["jax_ms"]),
+                                           "-" if r["torch_ms"] is None else ms(r["torch_ms"]),
+                                           ratio(r["jax_speedup"])])),
     "backbone-vs-reference": (["backbone_vs_reference_default"], [
         "frames", "JAX compile", "JAX", "PyTorch", "JAX / PyTorch speed", "XLA temporaries",
         "peak memory growth JAX / PyTorch", "max abs difference"],

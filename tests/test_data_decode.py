@@ -68,6 +68,9 @@ def test_bad_images(tmp_path):
         read_rgb(tmp_path / "garbage.jpg")
     with pytest.raises(DatasetError, match="missing.jpg: cannot read"):
         read_rgb(tmp_path / "missing.jpg")
+    (tmp_path / "empty.jpg").write_bytes(b"")  # OpenCV's own error named no file
+    with pytest.raises(DatasetError, match=r"empty.jpg: empty file \(0 bytes\)"):
+        read_rgb(tmp_path / "empty.jpg")
     with pytest.raises(DatasetError, match="tiny.png: image is 40x10, smaller than 14 pixels"):
         load_image(tmp_path / "tiny.png", (28, 28))
     with pytest.raises(ValueError, match="multiples of the patch size 14"):

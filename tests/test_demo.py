@@ -1,5 +1,5 @@
-"""`python -m unipr3d_jax.demo` end to end on a small world, with 30 training steps of configs/demo.py: enough for the loss
-to fall and the recall to rise, which a trainer that does not learn would not give."""
+"""`python -m unipr3d_jax.demo` end to end on a small world, with 30 training steps of configs/demo.py: enough for the
+loss to fall and the recall to rise, which a trainer that does not learn would not give."""
 
 import json
 from pathlib import Path

@@ -1,11 +1,14 @@
 """Place search over users' own images: build, append, query, refusal of another model's index."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
-from unipr3d_jax.place_index import main
+from unipr3d_jax.place_index import main, read_index
 
 SIZE = "70x112"
 
@@ -51,7 +54,7 @@ def test_build_append_query(setup, capsys):
     assert main(["build", "--images", str(root / "walk1"), "--positions", str(root / "walk1.csv"), *common]) == 0
     assert main(["build", "--images", str(root / "walk2"), "--positions", str(root / "walk2.csv"), *common]) == 0
     assert "10 items (4 added)" in capsys.readouterr().out
-    descriptors = np.load(index / "descriptors.npy")
+    descriptors = read_index(index)[1]
     assert descriptors.shape == (10, 352)
     assert main(["query", "--index", str(index), "--images", str(root / "new"), "--positions", str(root / "new.csv"),
                  "--top-k", "3", "--visualize", str(root / "grids")]) == 0
@@ -74,7 +77,7 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
                  "--image-size", SIZE]) == 1
     error = capsys.readouterr().err
     assert "built with other settings" in error and "sequence_length" in error
-    assert np.load(index / "descriptors.npy").shape == (4, 352)  # 6 frames, windows of 3
+    assert read_index(index)[1].shape == (4, 352)  # 6 frames, windows of 3
     # Windows reuse each frame's DINOv2 pass; the descriptors are those of describing each window on its own.
     from unipr3d_jax import load_unipr3d
     from unipr3d_jax.data.decode import load_image
@@ -84,10 +87,57 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)
     size = tuple(int(v) for v in SIZE.split("x"))
     naive = np.asarray(model.apply(variables, np.stack([[load_image(p, size) for p in item] for item in items])))
-    np.testing.assert_allclose(np.load(index / "descriptors.npy"), naive, atol=2e-6, rtol=0)
+    np.testing.assert_allclose(read_index(index)[1], naive, atol=2e-6, rtol=0)
     other = root / "model_base_only"
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(other), "--dino-num-heads", "4",
                          "--stored-lora", "ignore"]) == 0
     capsys.readouterr()
     assert main(["query", "--index", str(index), "--images", str(root / "new"), "--checkpoint", str(other)]) == 1
     assert "built by another model" in capsys.readouterr().err
+
+
+class _Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("killed_at", ["descriptors written", "index written", "old descriptors removed"])
+def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, monkeypatch, killed_at):
+    import unipr3d_jax.place_index as place_index
+
+    identity = {"model": "m"}
+    old = np.arange(6, dtype=np.float32).reshape(3, 2)
+    place_index.write_index(tmp_path, identity, [{"item": [str(i)]} for i in range(3)], old, 0)
+    new = np.concatenate([old, -np.ones((2, 2), np.float32)])
+    replaced, real_replace = [], os.replace
+
+    def replace(src, dst):
+        if killed_at == "descriptors written" and not replaced:
+            raise _Killed
+        if killed_at == "index written" and len(replaced) == 1:
+            raise _Killed
+        replaced.append(dst)
+        return real_replace(src, dst)
+
+    def unlink(self, *args):
+        raise _Killed
+
+    monkeypatch.setattr(place_index.os, "replace", replace)
+    if killed_at == "old descriptors removed":
+        monkeypatch.setattr(Path, "unlink", unlink)
+    with pytest.raises(_Killed):
+        place_index.write_index(tmp_path, identity, [{"item": [str(i)]} for i in range(5)], new, 1)
+    monkeypatch.undo()
+    meta, descriptors = place_index.read_index(tmp_path)
+    expected = new if killed_at == "old descriptors removed" else old
+    np.testing.assert_array_equal(descriptors, expected)
+    assert len(meta["entries"]) == len(expected)
+
+
+def test_an_index_whose_parts_disagree_is_refused(tmp_path):
+    import unipr3d_jax.place_index as place_index
+    from unipr3d_jax.data.records import DatasetError
+
+    place_index.write_index(tmp_path, {}, [{"item": ["a"]}, {"item": ["b"]}], np.zeros((2, 4), np.float32), 0)
+    np.save(tmp_path / "descriptors-0.npy", np.zeros((3, 4), np.float32))
+    with pytest.raises(DatasetError, match="holds 3 descriptors but index.json lists 2 items"):
+        place_index.read_index(tmp_path)

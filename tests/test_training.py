@@ -103,6 +103,24 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_damaged_latest_checkpoint_is_set_aside_and_the_run_resumes_from_the_one_before(world, tmp_path):
+    import shutil
+
+    first = subprocess.run(_command(world, tmp_path, 8), capture_output=True, text=True, env=FAST_COMPILE)
+    assert first.returncode == 0, first.stderr
+    expected = [r["loss"] for r in read_metrics(tmp_path)]
+    state = tmp_path / "checkpoints" / "8" / "state"
+    shutil.rmtree(state)
+    state.mkdir()  # what a disk failure or a partial copy leaves
+    again = subprocess.run(_command(world, tmp_path, 8), capture_output=True, text=True, env=FAST_COMPILE)
+    assert again.returncode == 0, again.stderr
+    assert "checkpoint 8 cannot be read" in again.stderr and "8.damaged" in again.stderr
+    assert "at step 4" in again.stderr and (tmp_path / "checkpoints" / "8.damaged").is_dir()
+    assert [r["loss"] for r in read_metrics(tmp_path)] == expected  # steps 5-8 again, exactly
+    assert TrainCheckpoints(tmp_path / "checkpoints", 4, 3).latest_step() == 8
+
+
+@pytest.mark.slow
 def test_sigterm_saves_and_stops(world, tmp_path):
     run = _start(world, tmp_path, 200, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     checkpoints = tmp_path / "checkpoints"
@@ -207,6 +225,8 @@ def test_released_config_without_data_fails_fast_naming_the_key(tmp_path):
     (lambda c: setattr(c.loss, "name", "contrastive"), "loss.name"),
     (lambda c: setattr(c.model.backbone, "remat", "sometimes"), "model.backbone.remat"),
     (lambda c: setattr(c.model.heads, "num_clusters", 0), "model.heads.num_clusters"),
+    (lambda c: setattr(c.model.backbone, "lora_alpha", float("nan")), "model.backbone.lora_alpha"),
+    (lambda c: setattr(c, "max_steps", -5), "max_steps"),
 ])
 def test_config_errors_name_the_key_to_fix(tmp_path, change, key):
     config = _load_config("configs/seq5.py", "")

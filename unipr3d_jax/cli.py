@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def image_size(text: str) -> tuple[int, int]:
@@ -32,6 +33,16 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {text!r}")
+    return value
+
+
 def add_image_size(parser: argparse.ArgumentParser, default: tuple[int, int], what: str = "model input") -> None:
     parser.add_argument("--image-size", type=image_size, default=default, metavar="HxW",
                         help=f"{what} height x width (default {default[0]}x{default[1]})")
@@ -40,3 +51,19 @@ def add_image_size(parser: argparse.ArgumentParser, default: tuple[int, int], wh
 def add_batch_size(parser: argparse.ArgumentParser, default: int) -> None:
     parser.add_argument("--batch-size", type=positive_int, default=default, metavar="N",
                         help=f"items per batch (default {default})")
+
+
+def parse_config_flags(argv: list[str]) -> list[str]:
+    """absl's flag parsing for the commands configured by `--config file.py --config.<key>=<value>`, with one error
+    line instead of a traceback for an unknown key or a value of the wrong type."""
+    import sys
+
+    from absl import flags
+
+    try:
+        return flags.FLAGS(argv)
+    except (AttributeError, KeyError) as error:  # ml_collections' way of saying "no such key"
+        print(f"error: --config: no setting named {str(error).strip(chr(34))} in the config file", file=sys.stderr)
+    except (flags.Error, TypeError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+    sys.exit(2)

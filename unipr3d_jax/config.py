@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from unipr3d_jax.lora import LoRASettings
@@ -80,6 +81,8 @@ class BackboneConfig:
                 f"gives {self.embed_dim // self.num_heads}")
         if not isinstance(self.lora_rank, int) or self.lora_rank < 0:
             raise ValueError(f"BackboneConfig.lora_rank must be a non-negative integer, got {self.lora_rank!r}")
+        if not (isinstance(self.lora_alpha, (int, float)) and math.isfinite(self.lora_alpha) and self.lora_alpha > 0):
+            raise ValueError(f"BackboneConfig.lora_alpha must be a finite positive number, got {self.lora_alpha!r}")
         if not 0.0 <= self.lora_dropout < 1.0:
             raise ValueError(f"BackboneConfig.lora_dropout must be in [0, 1), got {self.lora_dropout!r}")
         if self.attention_implementation not in ATTENTION_IMPLEMENTATIONS:

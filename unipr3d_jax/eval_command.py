@@ -12,6 +12,7 @@ process encodes its share and process 0 searches and writes the results.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -20,13 +21,22 @@ import numpy as np
 from absl import app
 from ml_collections import config_flags
 
+from unipr3d_jax.cli import parse_config_flags
 from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
-from unipr3d_jax.evaluation import evaluate_places, format_table, save_results, score, write_challenge_submission
+from unipr3d_jax.evaluation import (
+    SEARCH_MODES,
+    evaluate_places,
+    format_table,
+    save_results,
+    score,
+    write_challenge_submission,
+)
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.sharding import initialize_distributed
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "eval.py"
-_CONFIG = config_flags.DEFINE_config_file("config", str(DEFAULT_CONFIG), "evaluation settings")
+# No default here: config_flags would read the command line at import. console_main adds the default file instead.
+_CONFIG = config_flags.DEFINE_config_file("config", None, f"evaluation settings (default {DEFAULT_CONFIG})")
 
 
 def _runs(config):
@@ -89,12 +99,36 @@ def run(config) -> dict:
     return results
 
 
+def check_config(config) -> None:
+    """Every setting that can be checked before a model or a dataset is read; raises naming the key."""
+    problems = []
+    if not config.ks or any(not isinstance(k, int) or k < 1 for k in config.ks):
+        problems.append(f"config.ks: must be positive integers, got {tuple(config.ks)}")
+    for key in ("top_k", "batch_size", "chunk_size", "sequence_length"):
+        if not isinstance(config[key], int) or config[key] < 1:
+            problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
+    if config.store_dtype not in ("float32", "float16"):
+        problems.append(f"config.store_dtype: must be float32 or float16, got {config.store_dtype!r}")
+    if config.search_mode not in SEARCH_MODES:
+        problems.append(f"config.search_mode: must be one of {SEARCH_MODES}, got {config.search_mode!r}")
+    if problems:
+        raise ValueError("; ".join(problems))
+
+
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    run(_CONFIG.value)
+    try:
+        check_config(_CONFIG.value)
+        run(_CONFIG.value)
+    except (ValueError, OSError) as error:  # bad settings, datasets, checkpoints or descriptors; unreadable files
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 
 def console_main() -> None:
-    app.run(main)
+    argv = list(sys.argv)
+    if not any(a == "--config" or a.startswith("--config=") for a in argv[1:]):
+        argv[1:1] = [f"--config={DEFAULT_CONFIG}"]
+    app.run(main, argv=argv, flags_parser=parse_config_flags)

@@ -13,9 +13,9 @@ import jax
 import numpy as np
 
 from unipr3d_jax.data.pipelines import LoadFrames
-from unipr3d_jax.data.records import PlaceSet
+from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
-from unipr3d_jax.retrieval import recall_at_k, resident_search, search
+from unipr3d_jax.retrieval import check_finite_rows, recall_at_k, resident_search, search
 
 
 SEARCH_MODES = ("stream", "resident")
@@ -28,6 +28,7 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
     passes; process 0 searches and returns the outcome of `score` (the others None). `store_path`: the database
     descriptors go to that memory-mapped file instead of host memory. Every image is checked to exist first, so a
     missing one fails before minutes of describing."""
+    _check_not_empty(places)
     places.check_files()
     load = LoadFrames(places.root, tuple(size_hw))
     database = describer(places.database, load, desc=f"{places.name} database", store_path=store_path,
@@ -43,17 +44,28 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
     return outcome
 
 
+def _check_not_empty(places: PlaceSet) -> None:
+    if not places.database or not places.queries:
+        raise DatasetError(f"{places.name} under {places.root}: {len(places.database)} database and "
+                           f"{len(places.queries)} query items; an evaluation needs both (is the folder complete?)")
+
+
 def score(places: PlaceSet, database: np.ndarray, queries: np.ndarray, ks=(1, 5, 10), top_k: int | None = None,
           chunk_size: int = 65536, search_mode: str = "stream") -> dict:
     """Search and Recall@k (as percentages) of given descriptors; returns the metrics with the predictions and
     distances. `search_mode`: "stream" reads the database chunk by chunk (any size), "resident" holds it split over
     this process's devices (it must fit their memory together)."""
+    _check_not_empty(places)
     if len(database) != len(places.database) or len(queries) != len(places.queries):
         raise ValueError(f"{places.name}: descriptors for {len(database)} database and {len(queries)} query items, "
                          f"but the set has {len(places.database)} and {len(places.queries)}")
     if search_mode not in SEARCH_MODES:
         raise ValueError(f"search_mode must be one of {SEARCH_MODES}, got {search_mode!r}")
+    if not ks or any(not isinstance(k, (int, np.integer)) or k < 1 for k in ks):
+        raise ValueError(f"ks must be positive integers, got {tuple(ks)}")
     top_k = top_k or max(ks)
+    check_finite_rows(database, f"{places.name} database", chunk_size)
+    check_finite_rows(queries, f"{places.name} queries", chunk_size)
     start = time.perf_counter()
     if search_mode == "stream":
         distances, predictions = search(queries, database, top_k, chunk_size)

@@ -29,7 +29,8 @@ from unipr3d_jax.data.sequences import anchor_first
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES
 from unipr3d_jax.retrieval import search
 
-INDEX_FILE, DESCRIPTORS_FILE = "index.json", "descriptors.npy"
+INDEX_FILE = "index.json"
+LEGACY_DESCRIPTORS = "descriptors.npy"  # indexes built before descriptors files were numbered
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
 EARTH_RADIUS = 6371000.0
 
@@ -122,8 +123,7 @@ def build(args) -> int:
     identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
                 "descriptor_dim": model.config.descriptor_dim, "sequence_length": args.sequence_length,
                 "size": list(args.image_size)}
-    meta_path = index / INDEX_FILE
-    old = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    old, old_descriptors = read_index(index) if (index / INDEX_FILE).is_file() else (None, None)
     if old is not None:
         clash = {k: (old["identity"][k], identity[k]) for k in ("model", "descriptor_dim", "sequence_length", "size")
                  if old["identity"][k] != identity[k]}
@@ -137,19 +137,51 @@ def build(args) -> int:
     descriptors = describe(model, variables, items, args.image_size, args.batch_size)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
-        descriptors = np.concatenate([np.load(index / DESCRIPTORS_FILE), descriptors])
+        descriptors = np.concatenate([old_descriptors, descriptors])
         entries = old["entries"] + entries
-    index.mkdir(parents=True, exist_ok=True)
-    _atomic_write(index / DESCRIPTORS_FILE, lambda f: np.save(f, descriptors.astype(np.float32)))
-    _atomic_write(meta_path, lambda f: f.write(json.dumps({"identity": identity, "entries": entries}).encode()))
+    write_index(index, identity, entries, descriptors, 0 if old is None else old.get("generation", 0) + 1)
     print(f"{index}: {len(entries)} items ({len(items)} added), descriptors {descriptors.shape}")
     return 0
+
+
+def write_index(index: Path, identity: dict, entries: list, descriptors: np.ndarray, generation: int) -> None:
+    """Writes the descriptors to a new numbered file, then index.json (naming it) by an atomic rename: a build
+    stopped at any point leaves the old index or the new one, never a mix. Older descriptors files go last."""
+    index.mkdir(parents=True, exist_ok=True)
+    name = f"descriptors-{generation}.npy"
+    _atomic_write(index / name, lambda f: np.save(f, descriptors.astype(np.float32)))
+    meta = {"identity": identity, "entries": entries, "descriptors": name, "generation": generation}
+    _atomic_write(index / INDEX_FILE, lambda f: f.write(json.dumps(meta).encode()))
+    for stale in [*index.glob("descriptors-*.npy"), index / LEGACY_DESCRIPTORS]:
+        if stale.name != name and stale.exists():
+            stale.unlink()
+
+
+def read_index(index: Path) -> tuple[dict, np.ndarray]:
+    """(index.json's contents, the descriptors memory-mapped); refuses an index whose parts disagree."""
+    meta_path = index / INDEX_FILE
+    try:
+        meta = json.loads(meta_path.read_text())
+        descriptors_path = index / meta.get("descriptors", LEGACY_DESCRIPTORS)
+        entries = meta["entries"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise DatasetError(f"{meta_path}: not a readable place index ({error!r})") from error
+    try:
+        descriptors = np.load(descriptors_path, mmap_mode="r")
+    except (OSError, ValueError) as error:
+        raise DatasetError(f"{descriptors_path}: the descriptors of {meta_path} cannot be read ({error})") from error
+    if descriptors.ndim != 2 or len(descriptors) != len(entries):
+        raise DatasetError(f"{index}: {descriptors_path.name} holds {descriptors.shape[0]} descriptors but "
+                           f"{INDEX_FILE} lists {len(entries)} items; the index is damaged, build it again")
+    return meta, descriptors
 
 
 def _atomic_write(path: Path, write) -> None:
     staging = path.with_name(path.name + ".partial")
     with open(staging, "wb") as f:
         write(f)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(staging, path)
 
 
@@ -157,7 +189,7 @@ def query(args) -> int:
     from unipr3d_jax import load_unipr3d
 
     index = Path(args.index)
-    meta = json.loads((index / INDEX_FILE).read_text())
+    meta, database = read_index(index)
     identity = meta["identity"]
     model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"])
     if model_identity(model, variables) != identity["model"]:
@@ -166,7 +198,6 @@ def query(args) -> int:
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
     descriptors = describe(model, variables, items, identity["size"], args.batch_size)
-    database = np.load(index / DESCRIPTORS_FILE, mmap_mode="r")
     k = min(args.top_k, len(database))
     distances, neighbours = search(descriptors, database, k)
     positions = read_positions(Path(args.positions)) if args.positions else {}
@@ -224,7 +255,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return build(args) if args.command == "build" else query(args)
-    except DatasetError as error:
+    except (ValueError, OSError) as error:  # DatasetError included: bad images, positions, videos or indexes
         print(f"error: {error}", file=sys.stderr)
         return 1
 

@@ -57,8 +57,21 @@ def _merge_chunk(queries, chunk, offset, best_distances, best_indices, k: int):
     return -negated, jnp.take_along_axis(all_indices, position, axis=1)
 
 
+def check_finite_rows(descriptors, what: str, chunk_size: int = 65536) -> None:
+    """Raises naming how many rows (and the first ones) hold NaN or infinite values: such a row would silently drop
+    out of every ranking, or rank nothing. Reads a memory-mapped array chunk by chunk."""
+    bad = []
+    for start, rows in _chunks(descriptors, chunk_size):
+        bad += (start + np.flatnonzero(~np.isfinite(rows).all(axis=1))).tolist()
+    if bad:
+        raise ValueError(f"{what}: {len(bad)} of {len(descriptors)} descriptors hold NaN or infinite values "
+                         f"(rows {bad[:10]}{' ...' if len(bad) > 10 else ''})")
+
+
 def _checked_queries(queries, database, k: int) -> np.ndarray:
     queries = np.asarray(queries, np.float32)
+    if not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
     if len(database) < k:
         raise ValueError(f"k={k} is larger than the database ({len(database)} descriptors)")
     if queries.shape[1] != database.shape[1]:
@@ -161,10 +174,16 @@ def brute_force_search(queries, database, k: int):
     return np.take_along_axis(distances, order, axis=1), order
 
 
+STORE_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
+
+
 class DescriptorStore:
     """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size."""
 
     def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32):
+        if np.dtype(dtype) not in STORE_DTYPES:
+            raise ValueError(f"{path}: descriptors are stored as float32 or float16, not {np.dtype(dtype)} (an "
+                             "integer type would round every value to 0)")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))

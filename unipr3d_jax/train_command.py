@@ -13,6 +13,7 @@ import sys
 from absl import app, logging
 from ml_collections import config_flags
 
+from unipr3d_jax.cli import parse_config_flags
 from unipr3d_jax.training.loop import INTERRUPTED, train
 from unipr3d_jax.training.settings import ConfigError
 
@@ -35,4 +36,4 @@ def main(argv) -> int:
 
 
 def console_main() -> None:
-    app.run(main)
+    app.run(main, flags_parser=parse_config_flags)

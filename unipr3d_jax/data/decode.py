@@ -33,9 +33,14 @@ def read_rgb(path: str | os.PathLike, min_side: int = 1) -> np.ndarray:
         data = path.read_bytes()
     except OSError as error:
         raise DatasetError(f"{path}: cannot read ({error.strerror})") from error
+    if not data:
+        raise DatasetError(f"{path}: empty file (0 bytes)")
     if data.startswith(_JPEG_START) and _JPEG_END not in data[-64:]:
         raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    except cv2.error as error:  # OpenCV raises for some malformed headers instead of returning None
+        raise DatasetError(f"{path}: not a decodable image ({str(error).strip().splitlines()[-1]})") from error
     if bgr is None:
         raise DatasetError(f"{path}: not a decodable image")
     if min(bgr.shape[:2]) < min_side:

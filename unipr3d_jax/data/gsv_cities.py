@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.data.records import DatasetError, check_inside_root
 from unipr3d_jax.data.tables import as_numbers, read_csv
 
 TRAIN_CITIES = ("Bangkok", "BuenosAires", "LosAngeles", "MexicoCity", "OSL", "Rome", "Barcelona", "Chicago",
@@ -25,6 +25,7 @@ def gsv_places(root, cities=TRAIN_CITIES, min_images: int = 4) -> dict[int, list
     """Place id -> image paths (relative to root) of every place with at least `min_images` images."""
     root = Path(root)
     places: dict[int, list[str]] = {}
+    seen: dict[str, str] = {}
     for index, city in enumerate(cities):
         path = root / "Dataframes" / f"{city}.csv"
         table = read_csv(path, COLUMNS)
@@ -34,7 +35,12 @@ def gsv_places(root, cities=TRAIN_CITIES, min_images: int = 4) -> dict[int, list
             name = image_name(table["city_id"][row], ints["place_id"][row], ints["year"][row], ints["month"][row],
                               ints["northdeg"][row], floats["lat"][row], floats["lon"][row], table["panoid"][row])
             relative = f"Images/{table['city_id'][row]}/{name}"
+            check_inside_root(relative, path, row)
             if not (root / relative).is_file():
                 raise DatasetError(f"{path}: row {row} names {relative}, which does not exist")
+            if relative in seen:
+                raise DatasetError(f"{path}: row {row} names {relative} again (first in {seen[relative]}); a "
+                                   "duplicated row would weigh that image twice")
+            seen[relative] = f"{path.name} row {row}"
             places.setdefault(ints["place_id"][row] + index * CITY_ID_STRIDE, []).append(relative)
     return {place: paths for place, paths in places.items() if len(paths) >= min_images}

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from unipr3d_jax.data.geometry import lax_sequence_positives
-from unipr3d_jax.data.records import DatasetError, PlaceSet
+from unipr3d_jax.data.records import DatasetError, PlaceSet, check_inside_root
 from unipr3d_jax.data.sequences import anchor_first, consecutive_windows
-from unipr3d_jax.data.tables import as_bool, as_numbers, read_csv
+from unipr3d_jax.data.tables import as_bool, as_numbers, check_unique, read_csv
 
 TRAIN_CITIES = ("trondheim", "london", "boston", "melbourne", "amsterdam", "helsinki", "tokyo", "toronto",
                 "saopaulo", "moscow", "zurich", "paris", "bangkok", "budapest", "austin", "berlin", "ottawa",
@@ -46,6 +46,7 @@ class MSLSFolder:
 def read_folder(root: Path, relative: str, subtask: str = "all", with_positions: bool = True) -> MSLSFolder:
     folder = root / relative
     seq = read_csv(folder / "seq_info.csv", ("key", "sequence_key", "frame_number"))
+    check_unique(seq["key"], folder / "seq_info.csv", "key")
     tables = {"seq_info.csv": seq, "subtask_index.csv": read_csv(folder / "subtask_index.csv", ("key", subtask))}
     if with_positions:
         tables["postprocessed.csv"] = read_csv(folder / "postprocessed.csv", (
@@ -64,6 +65,8 @@ def read_folder(root: Path, relative: str, subtask: str = "all", with_positions:
         fields.update(xy=np.stack([as_numbers(post["easting"], path, "easting"),
                                    as_numbers(post["northing"], path, "northing")], axis=1),
                       pano=as_bool(tables["raw.csv"]["pano"], folder / "raw.csv", "pano"))
+    for row, key in enumerate(fields["keys"]):
+        check_inside_root(f"{relative}/images/{key}.jpg", folder / "seq_info.csv", row)
     missing = [fields["keys"][i] for i in range(len(fields["keys"]))
                if not (folder / "images" / f"{fields['keys'][i]}.jpg").is_file()]
     if missing:

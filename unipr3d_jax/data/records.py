@@ -13,6 +13,19 @@ class DatasetError(ValueError):
     """A dataset on disk that does not have the documented format; the message names the file and the problem."""
 
 
+def leaves_root(relative: str) -> bool:
+    """Whether a name read from a dataset's files is absolute or climbs out of the dataset folder (`..`), as written;
+    symbolic links inside the folder are followed on purpose (datasets are often linked in from other disks)."""
+    normal = os.path.normpath(relative)
+    return os.path.isabs(normal) or normal == ".." or normal.startswith(".." + os.sep)
+
+
+def check_inside_root(relative: str, source, row) -> None:
+    """The readers' one check of every image name they read from a listing, CSV or file name."""
+    if leaves_root(relative):
+        raise DatasetError(f"{source}: row {row} names {relative!r}, which is absolute or leaves the dataset folder")
+
+
 @dataclasses.dataclass(frozen=True)
 class PlaceSet:
     """Database and query items of one evaluation set, with the ground truth of the evaluated queries.
@@ -43,16 +56,13 @@ class PlaceSet:
             raise DatasetError(f"{self.name}: items of different lengths {sorted(lengths)}")
 
     def check_files(self) -> None:
-        """Raises naming every referenced image that is missing or whose name leaves the root. Names are checked as
-        written (`..` and absolute paths refused); symbolic links inside the root are followed on purpose, since
-        large datasets are often linked in from other disks."""
+        """Raises naming every referenced image that is missing or whose name leaves the root (`leaves_root`)."""
         bad = []
         for item in self.database + self.queries:
             for relative in item:
-                normal = os.path.normpath(relative)
-                if os.path.isabs(normal) or normal == ".." or normal.startswith(".." + os.sep):
+                if leaves_root(relative):
                     bad.append(f"{relative} (outside the root)")
-                elif not (self.root / normal).is_file():
+                elif not (self.root / relative).is_file():
                     bad.append(f"{relative} (missing)")
         if bad:
             raise DatasetError(f"{self.name}: {len(bad)} image(s) under {self.root} cannot be used: {bad[:10]}")

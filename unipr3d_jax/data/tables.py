@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 from unipr3d_jax.data.records import DatasetError
@@ -14,7 +15,7 @@ def read_csv(path: Path, required: tuple[str, ...]) -> dict[str, list[str]]:
     """Columns of a CSV as lists of strings; raises if the file or a required column is missing."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing")
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # a byte-order mark, as spreadsheets write, is dropped
         reader = csv.DictReader(f)
         header = reader.fieldnames or []
         missing = [c for c in required if c not in header]
@@ -40,7 +41,24 @@ def as_bool(values: list[str], path: Path, column: str) -> list[bool]:
 
 
 def as_numbers(values: list[str], path: Path, column: str, kind=float) -> list:
-    try:
-        return [kind(v) for v in values]
-    except ValueError as error:
-        raise DatasetError(f"{path}: column {column!r}: {error}") from error
+    """The column as numbers; a value that is not one, or not finite, is refused naming its row."""
+    out = []
+    for i, v in enumerate(values):
+        try:
+            number = kind(v)
+        except ValueError:
+            raise DatasetError(f"{path}: column {column!r} row {i} is {v!r}, expected a number") from None
+        if not math.isfinite(number):
+            raise DatasetError(f"{path}: column {column!r} row {i} is {v!r}, expected a finite number")
+        out.append(number)
+    return out
+
+
+def check_unique(values: list[str], path: Path, column: str) -> None:
+    """Refuses a column whose values must identify rows but repeat (a duplicated row)."""
+    first = {}
+    for i, v in enumerate(values):
+        if v in first:
+            raise DatasetError(f"{path}: column {column!r} repeats {v!r} in rows {first[v]} and {i} (a duplicated "
+                               "row?)")
+        first[v] = i

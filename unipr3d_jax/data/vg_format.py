@@ -6,12 +6,13 @@ fields: [1] UTM easting, [2] northing; filtered Nordland keeps its frame number 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from unipr3d_jax.data.geometry import lax_sequence_positives, radius_positives
-from unipr3d_jax.data.records import DatasetError, PlaceSet
+from unipr3d_jax.data.records import DatasetError, PlaceSet, check_inside_root
 from unipr3d_jax.data.sequences import anchor_first, consecutive_windows
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -25,7 +26,14 @@ def list_images(root: Path, folder: str) -> list[str]:
     listing = directory.parent / f"{directory.name}_images_paths.txt"
     if listing.is_file():
         lines = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
-        return [f"{folder}/{line}" for line in lines]
+        paths = [f"{folder}/{line}" for line in lines]
+        for row, path in enumerate(paths):
+            check_inside_root(path, listing, row)
+        missing = [row for row, path in enumerate(paths) if not (root / path).is_file()]
+        if missing:
+            raise DatasetError(f"{listing}: {len(missing)} listed image(s) do not exist under {root}, e.g. row "
+                               f"{missing[0]} ({paths[missing[0]]})")
+        return paths
     if not directory.is_dir():
         raise DatasetError(f"{directory}: missing")
     found = sorted(p for p in directory.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
@@ -42,10 +50,20 @@ def name_fields(path: str) -> list[str]:
 
 
 def utm_of(paths: list[str]) -> np.ndarray:
-    try:
-        return np.asarray([[float(f[1]), float(f[2])] for f in map(name_fields, paths)], np.float64).reshape(-1, 2)
-    except ValueError as error:
-        raise DatasetError(f"a file name's easting/northing fields are not numbers ({error})") from error
+    """(easting, northing) of each file from fields 1 and 2 of its name; refused naming the file unless both are
+    finite numbers."""
+    xy = []
+    for path in paths:
+        fields = name_fields(path)
+        try:
+            east, north = float(fields[1]), float(fields[2])
+        except ValueError:
+            raise DatasetError(f"{path}: the easting/northing fields {fields[1]!r}, {fields[2]!r} are not "
+                               "numbers") from None
+        if not (math.isfinite(east) and math.isfinite(north)):
+            raise DatasetError(f"{path}: the easting/northing fields {fields[1]!r}, {fields[2]!r} are not finite")
+        xy.append((east, north))
+    return np.asarray(xy, np.float64).reshape(-1, 2)
 
 
 def vg_places(root, database: str = "images/test/database", queries: str = "images/test/queries",

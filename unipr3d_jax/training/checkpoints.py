@@ -33,6 +33,24 @@ class TrainCheckpoints:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def all_steps(self) -> list[int]:
+        """The steps of the complete checkpoints, oldest first."""
+        return sorted(self._manager.all_steps())
+
+    def set_aside(self, step: int) -> Path:
+        """Renames an unreadable checkpoint to <step>.damaged (kept for inspection, no longer a step), so that the
+        run can save that step again."""
+        source = Path(self._manager.directory) / str(step)
+        target = source.with_name(f"{step}.damaged")
+        if jax.process_index() == 0:
+            source.rename(target)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+            multihost_utils.sync_global_devices(f"checkpoint {step} set aside")
+        self._manager.reload()
+        self._last_saved = self._manager.latest_step()
+        return target
+
     def save(self, step: int, state: TrainState, data_state: dict, force: bool = False) -> bool:
         """Starts a save (asynchronously) at every `every_steps`-th step, or when `force`d, unless this step is
         saved already; returns whether it did."""

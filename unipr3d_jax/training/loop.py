@@ -31,7 +31,8 @@ from unipr3d_jax.training.data import TrainingData
 from unipr3d_jax.training.metrics_log import MetricsLog
 from unipr3d_jax.training.model_init import initial_model
 from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, split_variables, trainable_paths
-from unipr3d_jax.training.settings import check_config
+from unipr3d_jax.training.settings import ConfigError, check_config
+from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
 from unipr3d_jax.training.step import TrainState, compile_train_step, loss_function, new_state
 from unipr3d_jax.weights.model_dir import config_from_json, config_to_json, write_model_dir
 
@@ -41,6 +42,10 @@ INTERRUPTED, FINISHED = "interrupted", "finished"
 
 
 class TrainingDiverged(RuntimeError):
+    pass
+
+
+class TrainingCheckpointsDamaged(ValueError):
     pass
 
 
@@ -76,6 +81,9 @@ class Run:
         self.config = config
         self.workdir = Path(config.workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
+        self.lock = WorkdirLock(self.workdir)
+        if jax.process_index() == 0:  # the processes of one run share the workdir; the lock keeps other runs out
+            self.lock.acquire()
         self.mesh = make_mesh(config.mesh.model, jax.devices()[:config.mesh.devices or None])
         self.data = TrainingData(config.data, config.batch_size, config.seed)
         self.stages = plan_stages(config, self.data.steps_per_epoch)
@@ -86,6 +94,12 @@ class Run:
         self.log = MetricsLog(self.workdir)
         self.validation = load_dataset(config.validation.dataset, config.validation.data_root,
                                        config.validation.sequence_length) if config.validation.dataset else None
+        if self.checkpoints.latest_step() is not None:
+            try:
+                check_resumed_config(self.workdir / "config.json", config)
+            except ConfigError:
+                self.close()
+                raise
         if jax.process_index() == 0:
             (self.workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
 
@@ -112,7 +126,22 @@ class Run:
             paths = trainable_paths(variables, stage.trainable)
             state = put_on_mesh(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
             return model_config, state, {"epoch": 0, "iterator": None, "mined": None}
-        return self.restore(latest)
+        return self._restore_newest_readable()
+
+    def _restore_newest_readable(self):
+        """The newest checkpoint that reads back whole; a damaged one is reported in one line and the one before it
+        tried (Orbax and TensorStore raise many error types for missing or truncated files)."""
+        steps = self.checkpoints.all_steps()
+        for step in reversed(steps):
+            try:
+                return self.restore(step)
+            except Exception as error:  # noqa: BLE001 - reported, set aside, and the previous checkpoint is tried
+                reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
+                kept = self.checkpoints.set_aside(step)
+                _log.warning("checkpoint %d cannot be read (%s); kept as %s, trying the previous one", step, reason,
+                             kept)
+        raise TrainingCheckpointsDamaged(f"{self.workdir / 'checkpoints'}: none of the checkpoints {steps} can be "
+                                         "read; move the directory away to start again")
 
     def restore(self, step: int):
         """(model config, state, data position) of this run's checkpoint at `step`."""
@@ -253,6 +282,7 @@ class Run:
     def close(self) -> None:
         self.checkpoints.close()
         self.log.close()
+        self.lock.release()
 
     def _export(self, model_config: UniPR3DConfig, state: TrainState) -> None:
         variables = jax.device_get(state.variables) if jax.process_count() == 1 else (

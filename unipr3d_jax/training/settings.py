@@ -28,6 +28,9 @@ def base_config() -> ConfigDict:
     c.max_steps = 0  # stop after this many micro-batches (0: run every stage to the end)
     c.max_bad_steps = 10  # consecutive non-finite micro-batches tolerated before the run stops
     c.log_every_steps = 10
+    # Resuming a workdir with other model, data, loss or optimiser settings than it started with is refused, naming
+    # them; True resumes anyway (the settings that may always change are in training/workdir.py).
+    c.resume_with_changes = False
 
     c.data = ConfigDict(dict(
         kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
@@ -118,6 +121,11 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
     data_devices = devices // config.mesh.model
     if config.batch_size % data_devices:
         _fail("batch_size", f"{config.batch_size} is not divisible by the {data_devices} devices of the data axis")
+    for key in ("max_steps", "max_bad_steps"):
+        if not isinstance(config[key], int) or config[key] < 0:
+            _fail(key, f"must be a non-negative integer, got {config[key]!r}")
+    if config.log_every_steps < 1 or config.checkpoint.every_steps < 1 or config.checkpoint.keep < 1:
+        _fail("checkpoint", "log_every_steps, checkpoint.every_steps and checkpoint.keep must be >= 1")
     if config.grad_accumulation < 1:
         _fail("grad_accumulation", f"must be >= 1, got {config.grad_accumulation}")
     if config.loss.name not in LOSSES:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 from pathlib import Path
@@ -83,11 +84,25 @@ def _open_safetensors(path: Path) -> TensorSource:
     dtypes = {k: str(s.get_dtype()) for k, s in slices.items()}
 
     def get(opened, key: str) -> np.ndarray:
+        if dtypes[key] == "BF16":
+            return _read_bfloat16(path, key)
         if dtypes[key] not in ("F32", "F16", "F64"):
-            raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a float32 checkpoint")
+            raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a floating-point "
+                                  "checkpoint (F32, F16, BF16 or F64)")
         return np.asarray(opened.get_tensor(key), dtype=np.float32)
 
     return TensorSource(path, "safetensors", shapes, dtypes, handle, get, handle.metadata())
+
+
+def _read_bfloat16(path: Path, key: str) -> np.ndarray:
+    """A BF16 tensor as float32 (exactly: bfloat16 is the top half of a float32), read from the file's own layout,
+    since numpy, and so safetensors' numpy reader, has no bfloat16."""
+    with open(path, "rb") as f:
+        header_size = int.from_bytes(f.read(8), "little")
+        entry = json.loads(f.read(header_size))[key]
+    start, end = entry["data_offsets"]
+    raw = np.fromfile(path, dtype="<u2", count=(end - start) // 2, offset=8 + header_size + start)
+    return (raw.astype(np.uint32) << 16).view(np.float32).reshape(entry["shape"])
 
 
 def _open_torch(path: Path) -> TensorSource:

@@ -24,10 +24,11 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
     """Returns (module, {"params": ...}) for `module.apply`.
 
     `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a model directory
-    (written by `python -m unipr3d_jax.convert` or a training run). `overrides` are BackboneConfig fields: for a directory only runtime fields
-    such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
+    (written by `python -m unipr3d_jax.convert` or a training run). `overrides` are BackboneConfig fields: for a
+    directory only runtime fields such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
     `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says;
-    `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored.
+    `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored. Weights with
+    NaN or infinite values are refused naming the tensors; `allow_non_finite=True` loads them anyway (both loaders).
     """
     config, variables = _load(Path(src), BackboneConfig, overrides)
     return VGGTBackbone(config), variables
@@ -75,11 +76,12 @@ def _load(src: Path, kind: type, overrides: dict):
     model stored in either layout loads in either."""
     dtype = overrides.pop("compute_dtype", None) or inference_compute_dtype()
     scan = overrides.pop("scan_layers", None)
+    allow_non_finite = overrides.pop("allow_non_finite", False)
     if src.is_dir():
-        config, variables = _load_converted(src, overrides)
+        config, variables = _load_converted(src, overrides, allow_non_finite)
     else:
         with open_checkpoint(src) as source:
-            config, variables, _ = convert_source(source, **overrides)
+            config, variables, _ = convert_source(source, allow_non_finite=allow_non_finite, **overrides)
     backbone = config.backbone if isinstance(config, UniPR3DConfig) else config
     if scan is not None and scan != backbone.scan_layers:
         variables = stack_layers(variables, backbone.depth) if scan else unstack_layers(variables)
@@ -91,9 +93,9 @@ def _load(src: Path, kind: type, overrides: dict):
     return config, jax.device_put(variables)
 
 
-def _load_converted(directory: Path, overrides: dict):
+def _load_converted(directory: Path, overrides: dict, allow_non_finite: bool):
     size_overrides = sorted(set(overrides) - _RUNTIME_FIELDS)
     if size_overrides:
         raise ValueError(f"{directory}: {size_overrides} are fixed by the stored weights; only "
                          f"{sorted(_RUNTIME_FIELDS)} can be overridden")
-    return read_model_dir(directory, overrides)
+    return read_model_dir(directory, overrides, allow_non_finite)

@@ -21,6 +21,7 @@ from flax import traverse_util
 
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
+from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
 FORMAT_VERSION = 1
 VARIABLES_DIR, CONFIG_FILE, PROVENANCE_FILE = "variables", "config.json", "provenance.json"
@@ -95,9 +96,9 @@ def is_model_dir(path: Path) -> bool:
     return path.is_dir() and (path / CONFIG_FILE).is_file() and (path / VARIABLES_DIR).is_dir()
 
 
-def read_model_dir(directory: Path, runtime_changes: dict) -> tuple[ModelConfig, dict]:
+def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: bool = False) -> tuple[ModelConfig, dict]:
     """(config with `runtime_changes` applied, variables on this process's first device); the stored shapes must
-    be those the config needs."""
+    be those the config needs, and the values finite unless `allow_non_finite`."""
     if not is_model_dir(directory):
         raise ModelDirError(f"{directory}: not a model directory (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
     config = config_from_json(directory / CONFIG_FILE).replace(**runtime_changes)
@@ -115,4 +116,7 @@ def read_model_dir(directory: Path, runtime_changes: dict) -> tuple[ModelConfig,
     here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # not the devices of the process that wrote it
     target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
                                            for p, s in expected.items()})
-    return config, checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+    variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+    check_finite({"/".join(p): non_finite_count(v) for p, v in traverse_util.flatten_dict(variables).items()},
+                 str(directory), allow_non_finite)
+    return config, variables

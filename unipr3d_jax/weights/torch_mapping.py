@@ -20,6 +20,7 @@ from flax import traverse_util
 from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
 from unipr3d_jax.weights.checkpoint_files import TensorSource
+from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
 SOURCE_PREFIX = "aggregator."
 LIGHTNING_PREFIX = "model."
@@ -213,7 +214,7 @@ def plan_conversion(shapes: dict[str, tuple[int, ...]], config: BackboneConfig |
 
 
 def convert_source(source: TensorSource, stored_lora: str = "apply", lora_alpha: float | None = None,
-                   **overrides):
+                   allow_non_finite: bool = False, **overrides):
     """Returns (config, variables as a nested dict of host-resident jax arrays, report).
 
     For UniPR-3D checkpoints `stored_lora` says what to do with stored LoRA adapters: "apply" them on top of the
@@ -221,7 +222,8 @@ def convert_source(source: TensorSource, stored_lora: str = "apply", lora_alpha:
     weights with the update already merged, so this counts it twice, as the published numbers do) or "ignore"
     them (the stored base weights alone, the model as validated during training). Each tensor is read, transposed
     and moved into a jax array before the next one is read; jax arrays (unlike numpy ones) are written by Orbax
-    without an extra full copy, so peak memory stays near 1.5x the checkpoint.
+    without an extra full copy, so peak memory stays near 1.5x the checkpoint. Tensors with NaN or infinite values
+    are refused naming them, unless `allow_non_finite`.
     """
     notes = []
     if source.strip_common_prefix(LIGHTNING_PREFIX):
@@ -240,9 +242,12 @@ def convert_source(source: TensorSource, stored_lora: str = "apply", lora_alpha:
     notes += more
     plan, dropped = plan_conversion(source.shapes, config, extra_dropped)
     host = jax.devices("cpu")[0]
-    flat = {}
+    flat, non_finite = {}, {}
     for path, key in plan.items():
-        flat[path] = jax.device_put(to_flax_layout(path, source.get(key)), host)
+        array = to_flax_layout(path, source.get(key))
+        non_finite[key] = non_finite_count(array)
+        flat[path] = jax.device_put(array, host)
+    check_finite(non_finite, str(source.path), allow_non_finite)
     variables = traverse_util.unflatten_dict(flat)
     by_reason = collections.defaultdict(list)
     for key in dropped:

@@ -1,0 +1,235 @@
+"""Bad input and faults as a careless user meets them: refused with one line naming the file, key or argument, and no
+silent wrong result."""
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ml_collections import ConfigDict
+from safetensors.numpy import load_file, save_file
+
+from unipr3d_jax.convert import main as convert_main
+from unipr3d_jax.data.salad_lists import nordland
+from unipr3d_jax.training.settings import ConfigError
+from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
+
+REPO = Path(__file__).parent.parent
+
+
+def _eval(tmp_path, *overrides):
+    return subprocess.run([sys.executable, str(REPO / "eval.py"), "--config", f"{REPO / 'configs/eval.py'}:nordland",
+                           f"--config.workdir={tmp_path / 'eval'}", *overrides], capture_output=True, text=True)
+
+
+def _nordland_descriptors(tmp_path, corrupt=None) -> Path:
+    places = nordland("unused")
+    rng = np.random.default_rng(0)
+    database = rng.standard_normal((len(places.database), 8)).astype(np.float32)
+    queries = rng.standard_normal((len(places.queries), 8)).astype(np.float32)
+    if corrupt:
+        corrupt(database, queries)
+    path = tmp_path / "descriptors.npz"
+    np.savez(path, database=database, queries=queries)
+    return path
+
+
+def test_non_finite_descriptors_are_refused_naming_the_rows(tmp_path):
+    def corrupt(database, queries):
+        database[7, 3] = np.nan
+        queries[2] = np.inf
+
+    result = _eval(tmp_path, f"--config.descriptors={_nordland_descriptors(tmp_path, corrupt)}")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1] == "error: nordland database: 1 of 27592 descriptors hold NaN or infinite values (rows [7])"
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("override, named", [("--config.store_dtype=int8", "config.store_dtype"),
+                                             ("--config.ks=(0, 5)", "config.ks"),
+                                             ("--config.top_k=-1", "config.top_k"),
+                                             ("--config.batch_size=0", "config.batch_size")])
+def test_eval_settings_are_checked_before_anything_runs(tmp_path, override, named):
+    result = _eval(tmp_path, f"--config.descriptors={_nordland_descriptors(tmp_path)}", override)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith(f"error: {named}: ")
+
+
+@pytest.mark.parametrize("alpha", ["nan", "-1", "inf"])
+def test_converter_refuses_a_lora_alpha_that_is_not_finite_and_positive(tmp_path, fixtures_dir, alpha, capsys):
+    with pytest.raises(SystemExit) as exit_code:
+        convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(tmp_path / "out"), "--lora-alpha", alpha])
+    assert exit_code.value.code == 2
+    assert "argument --lora-alpha: expected a finite positive number" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_non_finite_weights_are_refused_unless_allowed(tmp_path, fixtures_dir, capsys):
+    tensors = load_file(fixtures_dir / "vggt_tiny.safetensors")
+    tensors["aggregator.frame_blocks.1.mlp.fc2.bias"][:3] = np.nan
+    save_file(tensors, tmp_path / "broken.safetensors")
+    assert convert_main([str(tmp_path / "broken.safetensors"), str(tmp_path / "out")]) == 1
+    error = capsys.readouterr().err
+    assert "1 tensor(s) hold NaN or infinite values: aggregator.frame_blocks.1.mlp.fc2.bias (3 values)" in error
+    assert not (tmp_path / "out").exists()
+    assert convert_main([str(tmp_path / "broken.safetensors"), str(tmp_path / "out"), "--allow-non-finite"]) == 0
+
+
+def test_bfloat16_safetensors_convert_like_bfloat16_pt_files(tmp_path, fixtures_dir):
+    import torch
+
+    from unipr3d_jax.weights.checkpoint_files import open_checkpoint
+
+    tensors = {k: torch.from_numpy(v).bfloat16() for k, v in load_file(fixtures_dir / "vggt_tiny.safetensors").items()}
+    from safetensors.torch import save_file as save_torch_file
+
+    save_torch_file(tensors, str(tmp_path / "bf16.safetensors"))
+    torch.save(tensors, tmp_path / "bf16.pt")
+    with open_checkpoint(tmp_path / "bf16.safetensors") as st, open_checkpoint(tmp_path / "bf16.pt") as pt:
+        for key in st.shapes:
+            np.testing.assert_array_equal(st.get(key), pt.get(key))
+    assert convert_main([str(tmp_path / "bf16.safetensors"), str(tmp_path / "out")]) == 0
+
+
+def test_a_second_run_on_a_workdir_is_refused_and_a_dead_holder_frees_it(tmp_path):
+    first = WorkdirLock(tmp_path)
+    first.acquire()
+    with pytest.raises(ConfigError, match=rf"{tmp_path} is in use by a running train.py \(pid \d+\)"):
+        WorkdirLock(tmp_path).acquire()
+    first.release()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[1]); "
+                               "from unipr3d_jax.training.workdir import WorkdirLock; "
+                               "lock = WorkdirLock(sys.argv[2]); lock.acquire(); print('held', flush=True); "
+                               "time.sleep(60)",
+                               str(REPO), str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(ConfigError, match="in use"):
+        WorkdirLock(tmp_path).acquire()
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    again = WorkdirLock(tmp_path)
+    again.acquire()  # the killed run's lock went with it
+    again.release()
+
+
+def test_resuming_with_other_model_or_data_settings_is_refused_naming_them(tmp_path):
+    stored = {"max_steps": 10, "log_every_steps": 10, "checkpoint": {"every_steps": 5, "keep": 3},
+              "model": {"backbone": {"embed_dim": 64}}, "data": {"root": "/data/msls", "workers": 0},
+              "optimizer": {"learning_rate": 1e-5}, "resume_with_changes": False}
+    (tmp_path / "config.json").write_text(json.dumps(stored))
+
+    def config(**changes):
+        values = json.loads(json.dumps(stored))
+        for dotted, value in changes.items():
+            *parents, leaf = dotted.split("__")
+            node = values
+            for part in parents:
+                node = node[part]
+            node[leaf] = value
+        return ConfigDict(values)
+
+    check_resumed_config(tmp_path / "config.json", config(max_steps=50, checkpoint__every_steps=2, data__workers=4))
+    with pytest.raises(ConfigError, match=r"data\.root, model\.backbone\.embed_dim, optimizer\.learning_rate "
+                                          r"\(stored in"):
+        check_resumed_config(tmp_path / "config.json", config(model__backbone__embed_dim=32,
+                                                               optimizer__learning_rate=1e-3, data__root="/x"))
+    check_resumed_config(tmp_path / "config.json", config(model__backbone__embed_dim=32, resume_with_changes=True))
+
+
+@pytest.mark.parametrize("command", [["train.py", "--config", "configs/seq5.py", "--config.bogus=1"],
+                                     ["eval.py", "--config.model.width=1"],
+                                     ["eval.py", "--config.batch_size=many"]])
+def test_unknown_or_malformed_settings_get_one_error_line(command):
+    result = subprocess.run([sys.executable, *command], cwd=REPO, capture_output=True, text=True)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    message = result.stderr.strip().splitlines()[-1]
+    assert message.startswith("error: ") and ("bogus" in message or "model" in message or "many" in message)
+
+
+def test_names_that_leave_the_dataset_folder_are_refused_by_the_readers(tmp_path):
+    from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
+
+    from unipr3d_jax.data.msls import read_folder
+    from unipr3d_jax.data.records import DatasetError
+    from unipr3d_jax.data.vg_format import list_images
+
+    folder = tmp_path / "msls" / "train_val" / "cph" / "query"
+    keys = write_msls_folder(folder, msls_rows([("s", [0, 1], [(0.0, 0.0), (2.0, 0.0)])]), seed=3)
+    for csv in folder.glob("*.csv"):
+        csv.write_text(csv.read_text().replace(keys[1], "../../../../../../x/secret"))
+    with pytest.raises(DatasetError, match=r"seq_info.csv: row 1 names .*secret.jpg', which is absolute or leaves"):
+        read_folder(tmp_path / "msls", "train_val/cph/query")
+
+    write_jpeg(tmp_path / "sfxl" / "database" / "a.jpg", 0)
+    listing = tmp_path / "sfxl" / "database_images_paths.txt"
+    listing.write_text("a.jpg\n../../outside.jpg\n")
+    with pytest.raises(DatasetError, match=r"database_images_paths.txt: row 1 names 'database/../../outside.jpg'"):
+        list_images(tmp_path / "sfxl", "database")
+    listing.write_text("a.jpg\nb.jpg\n")
+    with pytest.raises(DatasetError, match=r"1 listed image\(s\) do not exist .* row 1 \(database/b.jpg\)"):
+        list_images(tmp_path / "sfxl", "database")
+
+
+def test_a_gsv_cities_row_whose_city_id_leaves_the_folder_or_repeats_is_refused(tmp_path):
+    from unipr3d_jax.data.gsv_cities import gsv_places
+    from unipr3d_jax.data.records import DatasetError
+    from unipr3d_jax.data.synthetic import write_gsv_cities
+
+    write_gsv_cities(tmp_path, cities=("Bangkok",), places=4, size_hw=(28, 28), workers=1)
+    table = tmp_path / "Dataframes" / "Bangkok.csv"
+    header, first, *rest = table.read_text().splitlines()
+    city = header.split(",").index("city_id")
+    fields = first.split(",")
+    fields[city] = "../../x"
+    table.write_text("\n".join([header, ",".join(fields), *rest]) + "\n")
+    with pytest.raises(DatasetError, match=r"Bangkok.csv: row 0 names 'Images/\.\./\.\./x/"):
+        gsv_places(tmp_path, ("Bangkok",))
+    table.write_text("\n".join([header, first, first, *rest]) + "\n")
+    with pytest.raises(DatasetError, match=r"Bangkok.csv: row 1 names Images/.* again \(first in Bangkok.csv row 0\)"):
+        gsv_places(tmp_path, ("Bangkok",))
+
+
+def test_readers_name_the_row_of_a_bad_value_accept_a_bom_and_refuse_duplicated_rows(tmp_path):
+    from fakes.datasets import msls_rows, vg_name, write_msls_folder
+
+    from unipr3d_jax.data.msls import read_folder
+    from unipr3d_jax.data.records import DatasetError
+    from unipr3d_jax.data.vg_format import utm_of
+
+    folder = tmp_path / "msls" / "train_val" / "cph" / "database"
+    keys = write_msls_folder(folder, msls_rows([("s", [0, 1, 2], [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)])]), seed=5)
+    for csv in folder.glob("*.csv"):  # as a spreadsheet saves them
+        csv.write_bytes(b"\xef\xbb\xbf" + csv.read_bytes())
+    assert read_folder(tmp_path / "msls", "train_val/cph/database").keys == keys
+
+    post = folder / "postprocessed.csv"
+    original = post.read_text(encoding="utf-8-sig")
+    lines = original.splitlines()
+    fields = lines[2].split(",")
+    fields[lines[0].split(",").index("easting")] = "nan"
+    post.write_text("\n".join([lines[0], lines[1], ",".join(fields), *lines[3:]]) + "\n")
+    with pytest.raises(DatasetError, match=r"postprocessed.csv: column 'easting' row 1 is 'nan', expected a finite"):
+        read_folder(tmp_path / "msls", "train_val/cph/database")
+    post.write_text(original)
+
+    seq = folder / "seq_info.csv"
+    header, first, *rest = seq.read_text(encoding="utf-8-sig").splitlines()
+    seq.write_text("\n".join([header, first, first, *rest[1:]]) + "\n")
+    with pytest.raises(DatasetError, match=rf"seq_info.csv: column 'key' repeats '{keys[0]}' in rows 0 and 1"):
+        read_folder(tmp_path / "msls", "train_val/cph/database")
+
+    with pytest.raises(DatasetError, match=r"@inf@.*the easting/northing fields 'inf', .* are not finite"):
+        utm_of([vg_name(1.0, 2.0), vg_name(1.0, 2.0).replace(f"@{1.0:010.2f}@", "@inf@", 1)])
+
+
+def test_an_empty_evaluation_set_is_refused_naming_it(tmp_path):
+    from unipr3d_jax.data.records import DatasetError, PlaceSet
+    from unipr3d_jax.evaluation import score
+
+    empty = PlaceSet("tokyo247", tmp_path, (("db.jpg",),), (), ())
+    with pytest.raises(DatasetError, match=r"tokyo247 under .*: 1 database and 0 query items"):
+        score(empty, np.zeros((1, 4), np.float32), np.zeros((0, 4), np.float32))

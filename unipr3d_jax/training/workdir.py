@@ -1,0 +1,77 @@
+"""One run per workdir: a lock held while a run lives, and a resumed run's settings compared with the stored ones."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from pathlib import Path
+
+from unipr3d_jax.training.settings import ConfigError
+
+LOCK_FILE = "train.lock"
+# Settings a resumed run may change: how it logs, checkpoints and validates, where it stops, how it reads data and
+# joins hosts. Everything else (model, data, loss, optimiser, batch, seed, stages, mesh) would make the checkpoint
+# mean something other than the workdir says.
+SAFE_TO_CHANGE = ("max_steps", "max_bad_steps", "log_every_steps", "checkpoint.", "validation.every_steps",
+                  "validation.batch_size", "mining.batch_size", "data.workers", "distributed.", "resume_with_changes")
+
+
+class WorkdirLock:
+    """An exclusive `flock` on <workdir>/train.lock, released when the process exits however it exits (so a lock
+    left by a killed run is no lock). The file records the holder's pid for the message a second run gets."""
+
+    def __init__(self, workdir: Path):
+        self.path = Path(workdir) / LOCK_FILE
+        self._file = None
+
+    def acquire(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path, "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            handle.close()
+            raise ConfigError(f"config.workdir: {self.path.parent} is in use by a running train.py (pid {holder}); "
+                              "wait for it to finish or choose another workdir") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        self._file = handle
+
+    def release(self) -> None:
+        if self._file is not None:
+            fcntl.flock(self._file, fcntl.LOCK_UN)
+            self._file.close()
+            self._file = None
+
+
+def _flatten(values, prefix: str = "") -> dict:
+    if isinstance(values, dict):
+        return {k: v for key, value in values.items() for k, v in _flatten(value, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: values}
+
+
+def changed_settings(stored: dict, new: dict) -> list[str]:
+    """The settings (dotted keys) whose values differ and that a resumed run may not change; both configs as JSON
+    values."""
+    old_flat, new_flat = _flatten(stored), _flatten(new)
+    unset = "<unset>"
+    differ = sorted(k for k in set(old_flat) | set(new_flat) if old_flat.get(k, unset) != new_flat.get(k, unset))
+    return [k for k in differ if not any(k == s or (s.endswith(".") and k.startswith(s)) for s in SAFE_TO_CHANGE)]
+
+
+def check_resumed_config(stored_path: Path, config) -> None:
+    """Refuses a resumed run whose settings differ from those it started with, naming the keys, unless
+    `config.resume_with_changes`."""
+    if config.get("resume_with_changes", False) or not stored_path.is_file():
+        return
+    stored = json.loads(stored_path.read_text())
+    changed = changed_settings(stored, json.loads(config.to_json_best_effort()))
+    if changed:
+        raise ConfigError(f"config: resuming {stored_path.parent} with other settings than it started with: "
+                          f"{', '.join(changed)} (stored in {stored_path}); set them back, use a new workdir, or "
+                          "pass --config.resume_with_changes=True to resume anyway")
