@@ -1,6 +1,7 @@
 """The image-file entry point `python -m unipr3d_jax.extract`."""
 
 import numpy as np
+import pytest
 
 from unipr3d_jax import load_backbone
 from unipr3d_jax.data.decode import load_image
@@ -8,6 +9,7 @@ from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
 from unipr3d_jax.extract import main as extract_main
 
 
+@pytest.mark.slow
 def test_sequence_features_equal_a_direct_forward(tmp_path, fixtures_dir):
     import cv2
 

@@ -64,6 +64,7 @@ def test_single_images_on_eight_devices_equal_one_device(model_and_variables):
     assert eight.programs["forward"]._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_windows_encode_each_frame_once_and_equal_the_plain_path(model_and_variables):
     model, variables = model_and_variables
     frames = Frames(21, seed=1)
@@ -89,6 +90,7 @@ def test_windows_encode_each_frame_once_and_equal_the_plain_path(model_and_varia
     assert eight.programs["encode_into"]._cache_size() == eight.programs["from_cache"]._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_sliding_windows_of_a_video_as_the_search_makes_them(model_and_variables):
     model, variables = model_and_variables
     frames = Frames(11, seed=2)

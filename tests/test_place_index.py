@@ -38,6 +38,7 @@ def _mkdir(folder, name):
     return str(folder / name)
 
 
+@pytest.mark.slow
 def test_build_append_query(setup, capsys):
     from unipr3d_jax import load_unipr3d
     from unipr3d_jax.inference import compiled_programs

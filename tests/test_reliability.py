@@ -37,6 +37,7 @@ def _nordland_descriptors(tmp_path, corrupt=None) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_non_finite_descriptors_are_refused_naming_the_rows(tmp_path):
     def corrupt(database, queries):
         database[7, 3] = np.nan
@@ -49,6 +50,7 @@ def test_non_finite_descriptors_are_refused_naming_the_rows(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("override, named", [("--config.store_dtype=int8", "config.store_dtype"),
                                              ("--config.ks=(0, 5)", "config.ks"),
                                              ("--config.top_k=-1", "config.top_k"),
@@ -140,6 +142,7 @@ def test_resuming_with_other_model_or_data_settings_is_refused_naming_them(tmp_p
     check_resumed_config(tmp_path / "config.json", config(model__backbone__embed_dim=32, resume_with_changes=True))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [["train.py", "--config", "configs/seq5.py", "--config.bogus=1"],
                                      ["eval.py", "--config.model.width=1"],
                                      ["eval.py", "--config.batch_size=many"]])

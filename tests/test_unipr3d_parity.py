@@ -137,6 +137,7 @@ def _cosine(a, b):
     return np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
 
 
+@pytest.mark.slow
 def test_bfloat16_descriptors_on_fixture_inputs_and_street_images(io, fixtures_dir):
     """bfloat16 compute (float32 parameters), the default on accelerators, against float32: cosine >= 0.999."""
     from unipr3d_jax.data.synthetic import CONDITIONS, Street, render

@@ -94,6 +94,7 @@ def test_lora_merge_gives_the_same_descriptor(model_and_variables):
         merge_lora(model, merged)
 
 
+@pytest.mark.slow
 def test_dropout_needs_an_rng_and_training_gradients_are_finite(model_and_variables):
     model, variables = model_and_variables
     images = _images(2, 2, seed=6)
