@@ -236,3 +236,47 @@ def test_an_empty_evaluation_set_is_refused_naming_it(tmp_path):
     empty = PlaceSet("tokyo247", tmp_path, (("db.jpg",),), (), ())
     with pytest.raises(DatasetError, match=r"tokyo247 under .*: 1 database and 0 query items"):
         score(empty, np.zeros((1, 4), np.float32), np.zeros((0, 4), np.float32))
+
+
+def test_a_checkpoint_the_disk_refuses_is_one_error_and_the_earlier_ones_stay(tmp_path, monkeypatch):
+    from unipr3d_jax.training.checkpoints import CheckpointWriteError, TrainCheckpoints
+
+    checkpoints = TrainCheckpoints(tmp_path, every_steps=1, keep=3)
+    state = {"w": np.arange(4, dtype=np.float32)}
+    assert checkpoints.save(1, state, {"epoch": 0})
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(checkpoints._manager, "save", full_disk)
+    with pytest.raises(CheckpointWriteError, match=r"cannot write the checkpoint of step 2 \(\[Errno 28\] No space "
+                                                   r"left on device\); the earlier checkpoints \[1\] are intact"):
+        checkpoints.save(2, state, {"epoch": 0})
+    monkeypatch.undo()
+    restored, data = checkpoints.restore(1, state)
+    np.testing.assert_array_equal(restored["w"], state["w"])
+    checkpoints.close()
+
+
+def test_an_incomplete_model_directory_is_one_line_naming_it(tmp_path, fixtures_dir):
+    import shutil
+
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.weights.model_dir import ModelDirError
+
+    target = tmp_path / "model"
+    shutil.copytree(fixtures_dir / "model_dir_v0" / "unipr3d_tiny", target)
+    for data in (target / "variables" / "ocdbt.process_0" / "d").iterdir():
+        data.unlink()  # a copy that stopped half-way
+    with pytest.raises(ModelDirError, match=rf"{target / 'variables'}: .*(incomplete or damaged)"):
+        load_unipr3d(target)
+
+
+def test_place_search_arguments_are_checked_where_they_are_parsed(tmp_path, capsys):
+    from unipr3d_jax.place_index import main as place_index_main
+
+    for bad in (["--video-stride", "0"], ["--top-k", "-1"]):
+        with pytest.raises(SystemExit) as exit_code:
+            place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), *bad])
+        assert exit_code.value.code == 2
+        assert f"argument {bad[0]}: expected a positive integer" in capsys.readouterr().err

@@ -23,6 +23,11 @@ def image_size(text: str) -> tuple[int, int]:
     return height, width
 
 
+def first_line(error: BaseException) -> str:
+    """An exception's message cut to its first line, for one-line reports of errors from deep inside libraries."""
+    return (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

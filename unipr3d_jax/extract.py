@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         images = frames[:, None] if args.separate else frames[None]
         model, variables = load_backbone(args.checkpoint)
         features = extract_features(model, variables, images, args.layers)
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, OSError) as error:  # unreadable images or weights, bad sizes
         print(f"error: {error}", file=sys.stderr)
         return 1
     np.savez(args.out, **features)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from unipr3d_jax.cli import add_batch_size, add_image_size
+from unipr3d_jax.cli import add_batch_size, add_image_size, positive_float, positive_int
 from unipr3d_jax.data.decode import read_rgb
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError
@@ -241,17 +241,17 @@ def main(argv=None) -> int:
         sub.add_argument("--images", required=True, help="folder of images (ordered by name) or a video")
         sub.add_argument("--index", required=True, help="index directory")
         sub.add_argument("--positions", help="CSV name,x,y (metres) or name,lat,lon (degrees) per image name")
-        sub.add_argument("--video-stride", type=int, default=10, help="keep every n-th video frame")
+        sub.add_argument("--video-stride", type=positive_int, default=10, help="keep every n-th video frame")
         add_batch_size(sub, 8)
         if name == "build":
             sub.add_argument("--checkpoint", required=True)
-            sub.add_argument("--sequence-length", type=int, default=1)
+            sub.add_argument("--sequence-length", type=positive_int, default=1)
             add_image_size(sub, (392, 518))
         else:
             sub.add_argument("--checkpoint", help="default: the one the index was built with")
-            sub.add_argument("--top-k", type=int, default=5)
+            sub.add_argument("--top-k", type=positive_int, default=5)
             sub.add_argument("--visualize", help="folder for one image grid per query")
-            sub.add_argument("--radius", type=float, default=25.0, help="metres for a green border")
+            sub.add_argument("--radius", type=positive_float, default=25.0, help="metres for a green border")
     args = parser.parse_args(argv)
     try:
         return build(args) if args.command == "build" else query(args)

@@ -15,7 +15,6 @@ from ml_collections import config_flags
 
 from unipr3d_jax.cli import parse_config_flags
 from unipr3d_jax.training.loop import INTERRUPTED, train
-from unipr3d_jax.training.settings import ConfigError
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "training settings (configs/seq5.py, configs/single_gsv.py)")
 
@@ -28,7 +27,7 @@ def main(argv) -> int:
     logging.set_verbosity(logging.WARNING)  # Orbax reports every save at INFO
     try:
         result = train(_CONFIG.value)
-    except ConfigError as error:
+    except (ValueError, OSError) as error:  # settings (ConfigError), data, weights, a disk that refuses a checkpoint
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"{result['status']} at step {result['step']} ({result['skipped']} non-finite micro-batches skipped)")

@@ -13,7 +13,12 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
+from unipr3d_jax.cli import first_line
 from unipr3d_jax.training.step import TrainState
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (full or read-only disk); the earlier ones are untouched."""
 
 
 class TrainCheckpoints:
@@ -56,10 +61,17 @@ class TrainCheckpoints:
         saved already; returns whether it did."""
         if step == self._last_saved or not (force or step % self._every == 0):
             return False
-        self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                         data=ocp.args.JsonSave(data_state)), force=True)
+        try:
+            self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                             data=ocp.args.JsonSave(data_state)), force=True)
+        except Exception as error:  # noqa: BLE001 - a full or read-only disk surfaces as many error types
+            raise self._write_error(step, error) from error
         self._last_saved = step
         return True
+
+    def _write_error(self, step: int, error: BaseException) -> "CheckpointWriteError":
+        return CheckpointWriteError(f"{self._manager.directory}: cannot write the checkpoint of step {step} "
+                                    f"({first_line(error)}); the earlier checkpoints {self.all_steps()} are intact")
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict]:
         """The state at `step` with the structure, dtypes and shardings of `like`, and the data position."""
@@ -69,7 +81,10 @@ class TrainCheckpoints:
         return restored.state, restored.data
 
     def wait(self) -> None:
-        self._manager.wait_until_finished()
+        try:
+            self._manager.wait_until_finished()
+        except Exception as error:  # noqa: BLE001 - an asynchronous save that failed
+            raise self._write_error(self._last_saved, error) from error
 
     def close(self) -> None:
         self._manager.close()

@@ -19,6 +19,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import UniPR3DConfig
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
@@ -136,10 +137,9 @@ class Run:
             try:
                 return self.restore(step)
             except Exception as error:  # noqa: BLE001 - reported, set aside, and the previous checkpoint is tried
-                reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
                 kept = self.checkpoints.set_aside(step)
-                _log.warning("checkpoint %d cannot be read (%s); kept as %s, trying the previous one", step, reason,
-                             kept)
+                _log.warning("checkpoint %d cannot be read (%s); kept as %s, trying the previous one", step,
+                             first_line(error), kept)
         raise TrainingCheckpointsDamaged(f"{self.workdir / 'checkpoints'}: none of the checkpoints {steps} can be "
                                          "read; move the directory away to start again")
 

@@ -25,8 +25,9 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
 
     `src` is an upstream VGGT checkpoint (.safetensors, .pt, .pth), converted in memory, or a model directory
     (written by `python -m unipr3d_jax.convert` or a training run). `overrides` are BackboneConfig fields: for a
-    directory only runtime fields such as attention_implementation; for a checkpoint also num_heads / dino_num_heads. `compute_dtype` defaults to
-    `inference_compute_dtype()` (bfloat16 on accelerators, float32 on CPU), whatever the stored config says;
+    directory only runtime fields such as attention_implementation; for a checkpoint also num_heads /
+    dino_num_heads. `compute_dtype` defaults to `inference_compute_dtype()` (bfloat16 on accelerators, float32 on
+    CPU), whatever the stored config says;
     `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored. Weights with
     NaN or infinite values are refused naming the tensors; `allow_non_finite=True` loads them anyway (both loaders).
     """

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 from flax import traverse_util
 
+from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
 from unipr3d_jax.weights.finite import check_finite, non_finite_count
@@ -104,7 +105,12 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
     config = config_from_json(directory / CONFIG_FILE).replace(**runtime_changes)
     expected = variable_shapes(config)
     checkpointer = this_process_checkpointer()
-    stored = traverse_util.flatten_dict(checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
+    try:
+        stored = traverse_util.flatten_dict(
+            checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
+    except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for missing files
+        raise ModelDirError(f"{directory / VARIABLES_DIR}: an incomplete or damaged Orbax checkpoint "
+                            f"({first_line(error)})") from error
     stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
     if stored_shapes != expected:
         missing = sorted("/".join(p) for p in set(expected) - set(stored_shapes))
@@ -116,7 +122,11 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
     here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # not the devices of the process that wrote it
     target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
                                            for p, s in expected.items()})
-    variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+    try:
+        variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+    except Exception as error:  # noqa: BLE001 - as above
+        raise ModelDirError(f"{directory / VARIABLES_DIR}: the stored arrays cannot be read, the checkpoint is "
+                            f"incomplete or damaged ({first_line(error)})") from error
     check_finite({"/".join(p): non_finite_count(v) for p, v in traverse_util.flatten_dict(variables).items()},
                  str(directory), allow_non_finite)
     return config, variables
