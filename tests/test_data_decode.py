@@ -77,3 +77,21 @@ def test_bad_images(tmp_path):
         load_image(tmp_path / "ok.jpg", (30, 28))
     image = load_image(tmp_path / "ok.jpg", (28, 42))
     assert image.dtype == np.float32 and image.shape == (28, 42, 3) and 0 <= image.min() and image.max() <= 1
+
+
+def test_an_image_declaring_too_many_pixels_is_refused_before_decoding(tmp_path, monkeypatch):
+    import struct
+    import zlib
+
+    header = struct.pack(">IIBBBBB", 20_000, 10_000, 8, 2, 0, 0, 0)  # 200 M pixels, 600 MB decoded, in 33 bytes
+    chunk = b"IHDR" + header
+    (tmp_path / "bomb.png").write_bytes(b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(header)) + chunk
+                                        + struct.pack(">I", zlib.crc32(chunk)))
+    with pytest.raises(DatasetError, match=r"bomb.png: the image declares 20000x10000 pixels \(0.6 GiB decoded\), "
+                                           r"above the limit of 89,478,485 pixels \(set UNIPR3D_MAX_IMAGE_PIXELS"):
+        read_rgb(tmp_path / "bomb.png")
+    cv2.imwrite(str(tmp_path / "small.jpg"), np.zeros((20, 30, 3), np.uint8))
+    assert read_rgb(tmp_path / "small.jpg").shape == (20, 30, 3)
+    monkeypatch.setenv("UNIPR3D_MAX_IMAGE_PIXELS", "100")
+    with pytest.raises(DatasetError, match="declares 30x20 pixels"):
+        read_rgb(tmp_path / "small.jpg")

@@ -11,6 +11,7 @@ Pillow runs the vertical pass first, and the two then differ by at most one leve
 from __future__ import annotations
 
 import functools
+import io
 import os
 from pathlib import Path
 
@@ -19,6 +20,9 @@ import numpy as np
 from unipr3d_jax.data.records import DatasetError
 
 _JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+# Pillow's decompression-bomb limit: a small file can declare a huge image; refused before it is decoded.
+DEFAULT_MAX_IMAGE_PIXELS = 89_478_485
+MAX_PIXELS_VARIABLE = "UNIPR3D_MAX_IMAGE_PIXELS"
 _PRECISION_BITS = 22  # Pillow's fixed-point precision for 8-bit resampling (32 - 8 - 2)
 _ONE = 1 << _PRECISION_BITS
 
@@ -35,6 +39,7 @@ def read_rgb(path: str | os.PathLike, min_side: int = 1) -> np.ndarray:
         raise DatasetError(f"{path}: cannot read ({error.strerror})") from error
     if not data:
         raise DatasetError(f"{path}: empty file (0 bytes)")
+    _check_declared_size(path, data)
     if data.startswith(_JPEG_START) and _JPEG_END not in data[-64:]:
         raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
     try:
@@ -46,6 +51,18 @@ def read_rgb(path: str | os.PathLike, min_side: int = 1) -> np.ndarray:
     if min(bgr.shape[:2]) < min_side:
         raise DatasetError(f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]}, smaller than {min_side} pixels")
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def _check_declared_size(path: Path, data: bytes) -> None:
+    """Refuses an image whose header declares more pixels than the limit ($UNIPR3D_MAX_IMAGE_PIXELS, default
+    Pillow's), before decoding allocates them."""
+    import imagesize
+
+    limit = int(os.environ.get(MAX_PIXELS_VARIABLE, DEFAULT_MAX_IMAGE_PIXELS))
+    width, height = imagesize.get(io.BytesIO(data))  # (-1, -1) when the header is not one it knows
+    if width > 0 and height > 0 and width * height > limit:
+        raise DatasetError(f"{path}: the image declares {width}x{height} pixels ({3 * width * height / 2**30:.1f} GiB "
+                           f"decoded), above the limit of {limit:,} pixels (set {MAX_PIXELS_VARIABLE} to allow more)")
 
 
 @functools.lru_cache(maxsize=64)
