@@ -1,6 +1,8 @@
 """Every dataset reader on a tiny fake copy in its real format; expected items and ground truth are written out
 by construction or computed by brute force over the fake metadata, not by the readers' code."""
 
+import re
+
 import numpy as np
 import pytest
 import scipy.io
@@ -331,3 +333,15 @@ def test_place_set_checks(tmp_path):
     write_jpeg(tmp_path.parent / f"{tmp_path.name}_elsewhere.jpg", 1)
     (tmp_path / "linked.jpg").symlink_to(tmp_path.parent / f"{tmp_path.name}_elsewhere.jpg")
     PlaceSet("x", tmp_path, (("db.jpg",),), (("linked.jpg",),), (np.array([0]),)).check_files()
+
+
+@pytest.mark.parametrize("change, named", [
+    (dict(utm_q=[[np.nan, 1.0]]), "'utmQ' is malformed (expected 2 x N finite"),
+    (dict(queries=["../../../etc/x.jpg"]), "(qImage): row 0 names 'queries_real/"),
+])
+def test_a_malformed_pittsburgh_struct_is_refused_naming_the_field(tmp_path, change, named):
+    values = dict(db=["000/0000_pitch1_yaw1.jpg"], utm_db=[[0.0, 0.0]], queries=["000/q.jpg"], utm_q=[[1.0, 1.0]])
+    values.update(change)
+    _write_pitts_mat(tmp_path / "datasets/pitts30k_test.mat", **values)
+    with pytest.raises(DatasetError, match=re.escape(named)):
+        pittsburgh(tmp_path, "pitts30k_test")

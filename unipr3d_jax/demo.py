@@ -20,7 +20,7 @@ from pathlib import Path
 
 import jax
 
-from unipr3d_jax.cli import image_size
+from unipr3d_jax.cli import image_size, positive_int
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data import msls, synthetic
 from unipr3d_jax.data.registry import load_dataset
@@ -70,11 +70,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--config", type=Path, default=CONFIG, help="training config (default: configs/demo.py)")
     parser.add_argument("--workdir", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--train-frames", type=int, default=40, help="frames per traversal of a training city")
-    parser.add_argument("--val-frames", type=int, default=120, help="frames per traversal of a validation city")
+    parser.add_argument("--train-frames", type=positive_int, default=40, help="frames per traversal of a training city")
+    parser.add_argument("--val-frames", type=positive_int, default=120,
+                        help="frames per traversal of a validation city")
     parser.add_argument("--world-image-size", type=image_size, default=(112, 140), metavar="HxW",
                         help="height x width of the generated world's images (default 112x140)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="rendering processes")
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="rendering processes")
     args = parser.parse_args(argv)
     from unipr3d_jax import load_unipr3d
     from unipr3d_jax.training.loop import train

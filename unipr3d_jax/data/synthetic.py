@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from unipr3d_jax.cli import add_image_size
+from unipr3d_jax.cli import add_image_size, positive_int
 
 STREET_HALF_WIDTH = 9.0  # facade to street centre, metres
 SIDEWALK = 3.0
@@ -302,13 +302,17 @@ def main(argv=None) -> int:
     parser.add_argument("--format", choices=["msls", "gsv_cities", "vg"], required=True)
     add_image_size(parser, (392, 518), "rendered images'")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
     if args.out.exists() and any(args.out.iterdir()):
         print(f"error: {args.out} exists and is not empty", file=sys.stderr)
         return 1
     writer = {"msls": write_msls, "gsv_cities": write_gsv_cities, "vg": write_vg}[args.format]
-    writer(args.out, size_hw=args.image_size, seed=args.seed, workers=args.workers)
+    try:
+        writer(args.out, size_hw=args.image_size, seed=args.seed, workers=args.workers)
+    except OSError as error:  # a full or read-only disk
+        print(f"error: cannot write the world to {args.out} ({error})", file=sys.stderr)
+        return 1
     print(f"wrote a {args.format} street world to {args.out}")
     return 0
 
