@@ -280,3 +280,14 @@ def test_place_search_arguments_are_checked_where_they_are_parsed(tmp_path, caps
             place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), *bad])
         assert exit_code.value.code == 2
         assert f"argument {bad[0]}: expected a positive integer" in capsys.readouterr().err
+
+
+def test_bad_positions_are_refused_naming_the_row(tmp_path):
+    from unipr3d_jax.data.records import DatasetError
+    from unipr3d_jax.place_index import read_positions
+
+    (tmp_path / "walk.csv").write_text("\ufeffname,lat,lon\na.jpg,40.44,-79.99\nb.jpg,north,-79.98\n")
+    with pytest.raises(DatasetError, match=r"walk.csv: column 'lat' row 1 is 'north', expected a number"):
+        read_positions(tmp_path / "walk.csv")
+    (tmp_path / "walk.csv").write_text("name,x,y\na.jpg,0,0\nb.jpg,3,4\n")
+    assert read_positions(tmp_path / "walk.csv") == {"a.jpg": (0.0, 0.0), "b.jpg": (3.0, 4.0)}

@@ -11,7 +11,6 @@ that made it; adding images to an index appends, and an index made by another mo
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
 import math
@@ -26,6 +25,7 @@ from unipr3d_jax.data.decode import read_rgb
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError
 from unipr3d_jax.data.sequences import anchor_first
+from unipr3d_jax.data.tables import as_numbers, read_csv
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES
 from unipr3d_jax.retrieval import search
 
@@ -78,19 +78,20 @@ def list_frames(source: Path, frames_dir: Path, video_stride: int = 10) -> list[
 
 
 def read_positions(path: Path) -> dict[str, tuple[float, float]]:
-    """`name,x,y` in metres or `name,lat,lon` in degrees (projected to local metres) per image file name."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    """`name,x,y` in metres or `name,lat,lon` in degrees (projected to local metres) per image file name; a value
+    that is not a finite number is refused naming its row."""
+    header = read_csv(path, ("name",))
+    if not header["name"]:
         raise DatasetError(f"{path}: no rows")
-    columns = set(rows[0])
-    if {"name", "x", "y"} <= columns:
-        return {r["name"]: (float(r["x"]), float(r["y"])) for r in rows}
-    if {"name", "lat", "lon"} <= columns:
-        lat0 = math.radians(float(rows[0]["lat"]))
-        return {r["name"]: (math.radians(float(r["lon"])) * EARTH_RADIUS * math.cos(lat0),
-                            math.radians(float(r["lat"])) * EARTH_RADIUS) for r in rows}
-    raise DatasetError(f"{path}: expected columns name,x,y (metres) or name,lat,lon (degrees), got {sorted(columns)}")
+    if {"x", "y"} <= set(header):
+        xs, ys = (as_numbers(header[c], path, c) for c in ("x", "y"))
+        return dict(zip(header["name"], zip(xs, ys)))
+    if {"lat", "lon"} <= set(header):
+        lats, lons = (as_numbers(header[c], path, c) for c in ("lat", "lon"))
+        scale = EARTH_RADIUS * math.cos(math.radians(lats[0]))
+        return {name: (math.radians(lon) * scale, math.radians(lat) * EARTH_RADIUS)
+                for name, lat, lon in zip(header["name"], lats, lons)}
+    raise DatasetError(f"{path}: expected columns name,x,y (metres) or name,lat,lon (degrees), got {sorted(header)}")
 
 
 def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
