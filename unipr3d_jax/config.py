@@ -12,6 +12,8 @@ ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn", "blockwise", "splash")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 # Rematerialisation of each aggregator block in the backward pass: what the forward keeps (jax.checkpoint policies).
 REMAT_POLICIES = ("none", "full", "dots")
+# Backbone fields that change how the model computes, not which weights it has.
+RUNTIME_FIELDS = ("attention_implementation", "compute_dtype", "remat")
 
 
 def _replace(self, **changes: Any):

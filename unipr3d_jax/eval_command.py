@@ -32,6 +32,7 @@ from unipr3d_jax.evaluation import (
     write_challenge_submission,
 )
 from unipr3d_jax.inference import Describer
+from unipr3d_jax.retrieval import STORE_DTYPES
 from unipr3d_jax.sharding import initialize_distributed
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "eval.py"
@@ -107,8 +108,9 @@ def check_config(config) -> None:
     for key in ("top_k", "batch_size", "chunk_size", "sequence_length"):
         if not isinstance(config[key], int) or config[key] < 1:
             problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
-    if config.store_dtype not in ("float32", "float16"):
-        problems.append(f"config.store_dtype: must be float32 or float16, got {config.store_dtype!r}")
+    if config.store_dtype not in [d.name for d in STORE_DTYPES]:
+        problems.append(f"config.store_dtype: must be one of {[d.name for d in STORE_DTYPES]}, got "
+                        f"{config.store_dtype!r}")
     if config.search_mode not in SEARCH_MODES:
         problems.append(f"config.search_mode: must be one of {SEARCH_MODES}, got {config.search_mode!r}")
     if problems:

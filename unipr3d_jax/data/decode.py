@@ -15,6 +15,7 @@ import io
 import os
 from pathlib import Path
 
+import imagesize
 import numpy as np
 
 from unipr3d_jax.data.records import DatasetError
@@ -56,8 +57,6 @@ def read_rgb(path: str | os.PathLike, min_side: int = 1) -> np.ndarray:
 def _check_declared_size(path: Path, data: bytes) -> None:
     """Refuses an image whose header declares more pixels than the limit ($UNIPR3D_MAX_IMAGE_PIXELS, default
     Pillow's), before decoding allocates them."""
-    import imagesize
-
     limit = int(os.environ.get(MAX_PIXELS_VARIABLE, DEFAULT_MAX_IMAGE_PIXELS))
     width, height = imagesize.get(io.BytesIO(data))  # (-1, -1) when the header is not one it knows
     if width > 0 and height > 0 and width * height > limit:

@@ -21,6 +21,10 @@ class CheckpointWriteError(OSError):
     """A checkpoint could not be written (full or read-only disk); the earlier ones are untouched."""
 
 
+class CheckpointReadError(ValueError):
+    """A checkpoint that does not read back whole (missing or truncated files)."""
+
+
 class TrainCheckpoints:
     """Saves every `every_steps` steps (and when forced), keeps the last `keep`, restores the latest."""
 
@@ -76,8 +80,12 @@ class TrainCheckpoints:
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict]:
         """The state at `step` with the structure, dtypes and shardings of `like`, and the data position."""
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                                       data=ocp.args.JsonRestore()))
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
+        except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for damaged files
+            raise CheckpointReadError(f"checkpoint {step} cannot be read ({first_line(error)}) in "
+                                      f"{self._manager.directory}") from error
         return restored.state, restored.data
 
     def wait(self) -> None:

@@ -19,7 +19,6 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
-from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import UniPR3DConfig
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
@@ -27,7 +26,7 @@ from unipr3d_jax.inference import Describer
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.sharding import global_batch, initialize_distributed, make_mesh, put_on_mesh, tree_sharding
 from unipr3d_jax.training import mining
-from unipr3d_jax.training.checkpoints import StopRequest, TrainCheckpoints
+from unipr3d_jax.training.checkpoints import CheckpointReadError, StopRequest, TrainCheckpoints
 from unipr3d_jax.training.data import TrainingData
 from unipr3d_jax.training.metrics_log import MetricsLog
 from unipr3d_jax.training.model_init import initial_model
@@ -85,22 +84,23 @@ class Run:
         self.lock = WorkdirLock(self.workdir)
         if jax.process_index() == 0:  # the processes of one run share the workdir; the lock keeps other runs out
             self.lock.acquire()
+        self.checkpoints = TrainCheckpoints(self.workdir / "checkpoints", config.checkpoint.every_steps,
+                                            config.checkpoint.keep)
+        if self.checkpoints.latest_step() is not None:  # before the data and the weights are read
+            try:
+                check_resumed_config(self.workdir / "config.json", config)
+            except ConfigError:
+                self.checkpoints.close()
+                self.lock.release()
+                raise
         self.mesh = make_mesh(config.mesh.model, jax.devices()[:config.mesh.devices or None])
         self.data = TrainingData(config.data, config.batch_size, config.seed)
         self.stages = plan_stages(config, self.data.steps_per_epoch)
         self.total_steps = self.stages[-1].end if not config.max_steps else min(config.max_steps,
                                                                                 self.stages[-1].end)
-        self.checkpoints = TrainCheckpoints(self.workdir / "checkpoints", config.checkpoint.every_steps,
-                                            config.checkpoint.keep)
         self.log = MetricsLog(self.workdir)
         self.validation = load_dataset(config.validation.dataset, config.validation.data_root,
                                        config.validation.sequence_length) if config.validation.dataset else None
-        if self.checkpoints.latest_step() is not None:
-            try:
-                check_resumed_config(self.workdir / "config.json", config)
-            except ConfigError:
-                self.close()
-                raise
         if jax.process_index() == 0:
             (self.workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
 
@@ -130,16 +130,15 @@ class Run:
         return self._restore_newest_readable()
 
     def _restore_newest_readable(self):
-        """The newest checkpoint that reads back whole; a damaged one is reported in one line and the one before it
-        tried (Orbax and TensorStore raise many error types for missing or truncated files)."""
+        """The newest checkpoint that reads back whole; a damaged one is reported in one line, set aside, and the one
+        before it tried."""
         steps = self.checkpoints.all_steps()
         for step in reversed(steps):
             try:
                 return self.restore(step)
-            except Exception as error:  # noqa: BLE001 - reported, set aside, and the previous checkpoint is tried
+            except CheckpointReadError as error:
                 kept = self.checkpoints.set_aside(step)
-                _log.warning("checkpoint %d cannot be read (%s); kept as %s, trying the previous one", step,
-                             first_line(error), kept)
+                _log.warning("%s; kept as %s, trying the previous one", error, kept)
         raise TrainingCheckpointsDamaged(f"{self.workdir / 'checkpoints'}: none of the checkpoints {steps} can be "
                                          "read; move the directory away to start again")
 
@@ -291,8 +290,8 @@ class Run:
             return
         target = self.workdir / "model"
         shutil.rmtree(target, ignore_errors=True)
-        write_model_dir(target, model_config, variables, {"trained_by": "unipr3d_jax train.py", "step": int(state.step),
-                                                "workdir": str(self.workdir)})
+        provenance = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
+        write_model_dir(target, model_config, variables, provenance)
 
 
 def train(config) -> dict:

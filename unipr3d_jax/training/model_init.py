@@ -5,16 +5,15 @@ from __future__ import annotations
 
 from flax import traverse_util
 
-from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
+from unipr3d_jax.config import RUNTIME_FIELDS, BackboneConfig, UniPR3DConfig
 from unipr3d_jax.model import init_unipr3d
 from unipr3d_jax.training.optimizer import HEADS
 from unipr3d_jax.training.settings import ConfigError, model_from_section
 from unipr3d_jax.weights import load_backbone, load_unipr3d
 
 
-# Backbone fields that weights do not fix: how the model computes, and the LoRA adapters training adds.
-_NOT_IN_WEIGHTS = {"attention_implementation", "compute_dtype", "remat", "scan_layers", "lora_rank", "lora_alpha",
-                   "lora_dropout"}
+# Backbone fields that weights do not fix: how the model computes, its parameter layout, the LoRA training adds.
+_NOT_IN_WEIGHTS = {*RUNTIME_FIELDS, "scan_layers", "lora_rank", "lora_alpha", "lora_dropout"}
 
 
 def check_backbone_fits(model: UniPR3DConfig, weights: BackboneConfig, source: str) -> None:

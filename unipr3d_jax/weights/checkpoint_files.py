@@ -82,10 +82,11 @@ def _open_safetensors(path: Path) -> TensorSource:
         raise CheckpointError(f"{path}: not a readable safetensors file ({error})") from error
     shapes = {k: tuple(s.get_shape()) for k, s in slices.items()}
     dtypes = {k: str(s.get_dtype()) for k, s in slices.items()}
+    bfloat16 = _bfloat16_layout(path) if "BF16" in dtypes.values() else {}
 
     def get(opened, key: str) -> np.ndarray:
-        if dtypes[key] == "BF16":
-            return _read_bfloat16(path, key)
+        if key in bfloat16:
+            return _read_bfloat16(path, *bfloat16[key])
         if dtypes[key] not in ("F32", "F16", "F64"):
             raise CheckpointError(f"{path}: tensor {key!r} has dtype {dtypes[key]}; expected a floating-point "
                                   "checkpoint (F32, F16, BF16 or F64)")
@@ -94,15 +95,21 @@ def _open_safetensors(path: Path) -> TensorSource:
     return TensorSource(path, "safetensors", shapes, dtypes, handle, get, handle.metadata())
 
 
-def _read_bfloat16(path: Path, key: str) -> np.ndarray:
-    """A BF16 tensor as float32 (exactly: bfloat16 is the top half of a float32), read from the file's own layout,
-    since numpy, and so safetensors' numpy reader, has no bfloat16."""
+def _bfloat16_layout(path: Path) -> dict[str, tuple[int, int, tuple[int, ...]]]:
+    """Key -> (byte offset, element count, shape) of every BF16 tensor, from the file's header (read once)."""
     with open(path, "rb") as f:
         header_size = int.from_bytes(f.read(8), "little")
-        entry = json.loads(f.read(header_size))[key]
-    start, end = entry["data_offsets"]
-    raw = np.fromfile(path, dtype="<u2", count=(end - start) // 2, offset=8 + header_size + start)
-    return (raw.astype(np.uint32) << 16).view(np.float32).reshape(entry["shape"])
+        header = json.loads(f.read(header_size))
+    return {key: (8 + header_size + entry["data_offsets"][0],
+                  (entry["data_offsets"][1] - entry["data_offsets"][0]) // 2, tuple(entry["shape"]))
+            for key, entry in header.items() if key != "__metadata__" and entry["dtype"] == "BF16"}
+
+
+def _read_bfloat16(path: Path, offset: int, count: int, shape: tuple[int, ...]) -> np.ndarray:
+    """A BF16 tensor as float32 (exactly: bfloat16 is the top half of a float32), read from the file's own layout,
+    since numpy, and so safetensors' numpy reader, has no bfloat16."""
+    raw = np.fromfile(path, dtype="<u2", count=count, offset=offset)
+    return (raw.astype(np.uint32) << 16).view(np.float32).reshape(shape)
 
 
 def _open_torch(path: Path) -> TensorSource:

@@ -8,7 +8,7 @@ from pathlib import Path
 import jax
 
 from unipr3d_jax.backbone import VGGTBackbone
-from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
+from unipr3d_jax.config import RUNTIME_FIELDS, BackboneConfig, UniPR3DConfig
 from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
 from unipr3d_jax.weights.checkpoint_files import open_checkpoint
@@ -16,8 +16,6 @@ from unipr3d_jax.weights.layer_stacking import stack_layers, unstack_layers
 from unipr3d_jax.weights.model_dir import read_model_dir
 from unipr3d_jax.weights.torch_mapping import STORED_LORA_CHOICES, convert_source, lora_description
 
-# Fields that only change how the model computes, not which weights it has.
-_RUNTIME_FIELDS = {"attention_implementation", "compute_dtype", "remat"}
 
 
 def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, dict]:
@@ -95,8 +93,8 @@ def _load(src: Path, kind: type, overrides: dict):
 
 
 def _load_converted(directory: Path, overrides: dict, allow_non_finite: bool):
-    size_overrides = sorted(set(overrides) - _RUNTIME_FIELDS)
+    size_overrides = sorted(set(overrides) - set(RUNTIME_FIELDS))
     if size_overrides:
         raise ValueError(f"{directory}: {size_overrides} are fixed by the stored weights; only "
-                         f"{sorted(_RUNTIME_FIELDS)} can be overridden")
+                         f"{sorted(RUNTIME_FIELDS)} can be overridden")
     return read_model_dir(directory, overrides, allow_non_finite)
