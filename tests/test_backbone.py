@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numerics import FLOAT32_ATOL
 
 from unipr3d_jax import init_backbone, load_backbone, preset
 from unipr3d_jax.attention import dot_product_attention
@@ -65,9 +66,9 @@ def test_layer_selection(backbone):
     model, variables = backbone
     images = _images(1, 2)
     everything = model.apply(variables, images, return_layers="all")["layers"]
-    np.testing.assert_array_equal(model.apply(variables, images)["layers"], everything[-1:])
-    np.testing.assert_array_equal(model.apply(variables, images, return_layers=(1, 0))["layers"], everything[::-1])
-    np.testing.assert_array_equal(model.apply(variables, images, return_layers=[-2])["layers"], everything[:1])
+    for selection, expected in ((None, everything[-1:]), ((1, 0), everything[::-1]), ([-2], everything[:1])):
+        got = model.apply(variables, images, return_layers=selection)["layers"]  # another program than "all"
+        np.testing.assert_allclose(got, expected, rtol=0, atol=FLOAT32_ATOL, err_msg=str(selection))
     with pytest.raises(ValueError, match="not a layer index"):
         model.apply(variables, images, return_layers=(2,))
 

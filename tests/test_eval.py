@@ -1,6 +1,8 @@
 """eval.py end to end on a generated dataset with the tiny reference model, and on precomputed descriptors; the
-expected recall is computed here by brute force, independently of the evaluation code."""
+expected neighbours are found here by brute force and the recall counted from them, independently of the evaluation
+code."""
 
+import functools
 import json
 import subprocess
 import sys
@@ -8,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numerics import FLOAT32_ATOL, assert_same_neighbours
 
 from unipr3d_jax import load_unipr3d
 from unipr3d_jax.config_files import load_config_file
@@ -29,10 +32,26 @@ def eval_config(datasets: str):
     return load_config_file(f"{REPO / 'configs' / 'eval.py'}:{datasets}")
 
 
-def _brute_force_recall(database, queries, positives, ks):
-    distances = ((queries[:, None, :].astype(np.float64) - database[None].astype(np.float64)) ** 2).sum(-1)
-    ranking = np.argsort(distances, axis=1, kind="stable")
-    return {k: 100.0 * np.mean([np.isin(ranking[i, :k], p).any() for i, p in enumerate(positives)]) for k in ks}
+def _brute_force(database, queries, k):
+    """float64 squared distances and the k nearest, in the order of the evaluation's predictions."""
+    database, queries = np.asarray(database, np.float64), np.asarray(queries, np.float64)
+    distances = (queries ** 2).sum(1)[:, None] - 2 * queries @ database.T + (database ** 2).sum(1)[None]
+    ranking = np.argsort(distances, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(distances, ranking, axis=1), ranking
+
+
+def _recall(predictions, positives, ks):
+    return {k: 100.0 * np.mean([np.isin(predictions[i, :k], p).any() for i, p in enumerate(positives)]) for k in ks}
+
+
+def _check_against_brute_force(workdir, name, results, database, queries, positives, ks, rtol=1e-5):
+    """The saved neighbours are the brute-force ones up to ties, and the reported recall is theirs."""
+    saved = np.load(workdir / f"{name}_predictions.npz")
+    assert_same_neighbours((saved["distances"], saved["predictions"]),
+                           _brute_force(database, queries, saved["predictions"].shape[1]), rtol)
+    expected = _recall(saved["predictions"], positives, ks)
+    assert {k: results[f"R@{k}"] for k in ks} == pytest.approx(expected, abs=1e-9)
+    return saved["predictions"]
 
 
 @pytest.mark.slow
@@ -45,22 +64,19 @@ def test_precomputed_descriptors_on_the_bundled_nordland_lists(tmp_path):
     np.savez(tmp_path / "descriptors.npz", database=database, queries=queries)
     config = eval_config("nordland")
     config.descriptors, config.workdir = str(tmp_path / "descriptors.npz"), str(tmp_path / "out")
-    results = run(config)
-    expected = _brute_force_recall(database, queries, places.positives, (1, 5, 10))
+    results = run(config)["nordland"]
     stored = json.loads((tmp_path / "out" / "results.json").read_text())["nordland"]
-    for k in (1, 5, 10):
-        assert abs(stored[f"R@{k}"] - expected[k]) < 1e-9 and abs(results["nordland"][f"R@{k}"] - expected[k]) < 1e-9
+    assert all(stored[f"R@{k}"] == results[f"R@{k}"] for k in (1, 5, 10))
+    check = functools.partial(_check_against_brute_force, name="nordland", database=database, queries=queries,
+                              positives=places.positives, ks=(1, 5, 10))
+    predictions = check(tmp_path / "out", results=stored)
     assert 50.0 <= stored["R@1"] < 52.0 and stored["num_queries"] == 2760 and stored["num_database"] == 27592
-    predictions = np.load(tmp_path / "out" / "nordland_predictions.npz")["predictions"]
     assert predictions.shape == (2760, 25) and (predictions[0::2, 0] == 10 * np.arange(0, 2760, 2)).all()
     assert stored["search_backend"] == "faiss"  # the default on CPU with faiss installed (the dev extra)
     config.search_backend, config.workdir = "jax", str(tmp_path / "jax")
-    assert {k: run(config)["nordland"][f"R@{k}"] for k in (1, 5, 10)} == {k: stored[f"R@{k}"] for k in (1, 5, 10)}
-    np.testing.assert_array_equal(np.load(tmp_path / "jax" / "nordland_predictions.npz")["predictions"], predictions)
+    check(tmp_path / "jax", results=run(config)["nordland"])
     config.search_mode, config.workdir = "resident", str(tmp_path / "resident")  # the database over 8 devices
-    assert run(config)["nordland"]["R@5"] == results["nordland"]["R@5"]
-    np.testing.assert_array_equal(np.load(tmp_path / "resident" / "nordland_predictions.npz")["predictions"],
-                                  predictions)
+    check(tmp_path / "resident", results=run(config)["nordland"])
 
 
 @pytest.mark.slow
@@ -90,12 +106,11 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
         images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
         return np.asarray(model.apply(variables, images))
 
-    expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5, 10))
     assert stored["num_database"] == 10 and stored["num_queries"] == 4 and stored["descriptor_dim"] == 352
-    for k in (1, 5, 10):
-        assert abs(stored[f"R@{k}"] - expected[k]) < 1e-9
-    database = np.load(tmp_path / "out" / "tokyo247_database.npy", mmap_mode="r")
-    np.testing.assert_allclose(database, describe(places.database), atol=1e-5)
+    database = describe(places.database)  # by another program than eval.py's
+    _check_against_brute_force(tmp_path / "out", "tokyo247", stored, database, describe(places.queries),
+                               places.positives, (1, 5, 10))
+    np.testing.assert_allclose(np.load(tmp_path / "out" / "tokyo247_database.npy"), database, atol=FLOAT32_ATOL)
     _check_prediction_images(tmp_path / "out" / "folders_predictions", places,
                              np.load(tmp_path / "out" / "folders_predictions.npz")["predictions"])
 
@@ -150,8 +165,8 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
         return np.asarray(model.apply(variables, images))
 
     assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
-    expected = _brute_force_recall(describe(places.database), describe(places.queries), places.positives, (1, 5))
-    assert abs(stored["R@1"] - expected[1]) < 1e-9 and abs(stored["R@5"] - expected[5]) < 1e-9
+    _check_against_brute_force(tmp_path / "o", "msls_val_seq", stored, describe(places.database),
+                               describe(places.queries), places.positives, (1, 5))
 
     # One compilation for every pass: batches are padded to a fixed shape (8 items in batches of 3 rounded up to
     # the 8 devices). The windows share frames, so they run through the frame cache.

@@ -5,6 +5,7 @@ padding of batches the devices do not divide; and the sharded resident search ag
 import jax
 import numpy as np
 import pytest
+from numerics import assert_same_neighbours
 
 from unipr3d_jax import init_unipr3d, tiny_unipr3d
 from unipr3d_jax.data.pipelines import LoadFrames
@@ -13,7 +14,7 @@ from unipr3d_jax.data.sequences import anchor_first
 from unipr3d_jax.data.synthetic import write_msls
 from unipr3d_jax.evaluation import evaluate_places, score
 from unipr3d_jax.inference import Describer, loaded_batches, plan_batches, plan_frame_cache
-from unipr3d_jax.retrieval import resident_search, search
+from unipr3d_jax.retrieval import recall_at_k, resident_search, search
 from unipr3d_jax.place_index import make_items
 from unipr3d_jax.sharding import make_mesh
 
@@ -144,8 +145,10 @@ def test_msls_sequences_encode_each_frame_once_with_the_plain_path_recall(model_
     queries = describer(places.queries, load, reuse_frames=False)
     assert describer.stats["dino_frames"] == 5 * len(places.queries)
     plain = score(places, database, queries, ks=(1, 5))
-    np.testing.assert_array_equal(reused["predictions"], plain["predictions"])
-    assert [reused["metrics"][f"R@{k}"] for k in (1, 5)] == [plain["metrics"][f"R@{k}"] for k in (1, 5)]
+    # The cache path is another program: its descriptors agree within rounding, its ranking up to ties.
+    assert_same_neighbours(*[(o["distances"], o["predictions"]) for o in (reused, plain)])
+    recall = recall_at_k(reused["predictions"], places.positives, (1, 5))
+    assert [reused["metrics"][f"R@{k}"] for k in (1, 5)] == [100 * recall[k] for k in (1, 5)]
 
 
 def test_resident_search_equals_streaming_search_on_eight_devices():
@@ -153,11 +156,10 @@ def test_resident_search_equals_streaming_search_on_eight_devices():
     database = rng.normal(size=(1003, 24)).astype(np.float32)
     database[500] = database[20]  # an exact tie: the lower index first
     queries = np.concatenate([rng.normal(size=(37, 24)), database[[20, 999]] + 1e-3]).astype(np.float32)
-    streamed_d, streamed_i = search(queries, database, 10, chunk_size=256, backend="jax")
+    streamed = search(queries, database, 10, chunk_size=256, backend="jax")
     resident_d, resident_i = resident_search(queries, database, 10, query_block=16)
-    np.testing.assert_array_equal(resident_i, streamed_i)
-    np.testing.assert_allclose(resident_d, streamed_d, atol=1e-5, rtol=0)
+    assert_same_neighbours((resident_d, resident_i), streamed)
     assert resident_i[37, :2].tolist() == [20, 500] and resident_i[38, 0] == 999
     assert len(jax.local_devices()) == 8
-    half = resident_search(queries, database.astype(np.float16), 10)  # float16 stays float16 on the devices
-    np.testing.assert_array_equal(half[1], search(queries, database.astype(np.float16), 10, backend="jax")[1])
+    half = database.astype(np.float16)  # float16 stays float16 on the devices
+    assert_same_neighbours(resident_search(queries, half, 10), search(queries, half, 10, backend="jax"))

@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 from flax import traverse_util
+from numerics import FLOAT32_ATOL
 
 from unipr3d_jax import load_unipr3d
 from unipr3d_jax.weights.model_dir import (
@@ -25,7 +26,7 @@ def test_a_directory_written_before_versioning_gives_the_same_descriptors(fixtur
     model, variables = load_unipr3d(legacy / "unipr3d_tiny")
     expected = np.load(legacy / "descriptors.npz")
     got = np.asarray(model.apply(variables, expected["images"]))
-    np.testing.assert_array_equal(got, expected["descriptors"])
+    np.testing.assert_allclose(got, expected["descriptors"], rtol=0, atol=FLOAT32_ATOL)  # computed on another CPU
 
 
 def test_written_directories_carry_the_version_and_round_trip(tmp_path, fixtures_dir):

@@ -1,6 +1,6 @@
 """eval.py on two JAX processes (one CPU device each, connected through jax.distributed and gloo) gives the same
-results.json recall and predictions, bit for bit, as one process with two devices: on sequences of 5, so the
-frame cache runs with each process loading its share of every chunk."""
+descriptors (within float32 rounding: the programs differ), neighbours (up to ties) and recall as one process with two
+devices: on sequences of 5, so the frame cache runs with each process loading its share of every chunk."""
 
 import json
 import os
@@ -12,8 +12,11 @@ import numpy as np
 import pytest
 
 from fakes.network import free_port
+from numerics import FLOAT32_ATOL, assert_same_neighbours
 from unipr3d_jax.convert import main as convert_main
+from unipr3d_jax.data.msls import VAL_CITIES, msls_places
 from unipr3d_jax.data.synthetic import write_msls
+from unipr3d_jax.retrieval import recall_at_k
 
 pytestmark = pytest.mark.slow
 
@@ -52,12 +55,15 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
 
     results = [json.loads((tmp_path / name / "results.json").read_text())["msls_val_seq"]
                for name in ("two_processes", "one_process")]
-    for key in ("R@1", "R@5", "num_queries", "num_database", "dino_frames"):
+    for key in ("num_queries", "num_database", "dino_frames"):
         assert results[0][key] == results[1][key], key
     assert results[0]["dino_frames"] < 5 * (results[0]["num_queries"] + results[0]["num_database"])
-    predictions = [np.load(tmp_path / name / "msls_val_seq_predictions.npz")["predictions"]
-                   for name in ("two_processes", "one_process")]
-    np.testing.assert_array_equal(*predictions)
+    saved = [np.load(tmp_path / name / "msls_val_seq_predictions.npz") for name in ("two_processes", "one_process")]
+    assert_same_neighbours(*[(s["distances"], s["predictions"]) for s in saved])
+    positives = msls_places(tmp_path / "data" / "msls", VAL_CITIES, length=5).positives
+    for result, s in zip(results, saved):
+        assert [result[f"R@{k}"] for k in (1, 5)] == [100 * recall_at_k(s["predictions"], positives, (1, 5))[k]
+                                                      for k in (1, 5)]
     databases = [np.load(tmp_path / name / "msls_val_seq_database.npy") for name in ("two_processes", "one_process")]
-    np.testing.assert_array_equal(*databases)
+    np.testing.assert_allclose(*databases, rtol=0, atol=FLOAT32_ATOL)
     assert not (tmp_path / "two_processes" / "results.json.partial").exists()

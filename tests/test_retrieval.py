@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 import pytest
+from numerics import assert_same_neighbours
 
 from unipr3d_jax.retrieval import (
     DescriptorStore,
@@ -39,9 +40,7 @@ def test_search_equals_brute_force(chunk_size, device_count, query_block):
     queries = rng.normal(size=(21, 24)).astype(np.float32)
     distances, indices = search(queries, database, k=7, chunk_size=chunk_size, devices=jax.devices()[:device_count],
                                 query_block=query_block, backend="jax")
-    reference_distances, reference_indices = brute_force_search(queries, database, 7)
-    np.testing.assert_array_equal(indices, reference_indices)
-    np.testing.assert_allclose(distances, reference_distances, rtol=1e-4, atol=1e-4)
+    assert_same_neighbours((distances, indices), brute_force_search(queries, database, 7))
 
 
 def test_faiss_backend_equals_brute_force_and_auto_picks_it_on_cpu():
@@ -49,9 +48,7 @@ def test_faiss_backend_equals_brute_force_and_auto_picks_it_on_cpu():
     database = rng.normal(size=(700, 24)).astype(np.float32)
     queries = rng.normal(size=(33, 24)).astype(np.float32)
     distances, indices = search(queries, database, k=9, chunk_size=64, backend="faiss")
-    reference_distances, reference_indices = brute_force_search(queries, database, 9)
-    np.testing.assert_array_equal(indices, reference_indices)
-    np.testing.assert_allclose(distances, reference_distances, rtol=1e-4, atol=1e-4)
+    assert_same_neighbours((distances, indices), brute_force_search(queries, database, 9))
     assert search_backend("auto") == "faiss" and search_backend("jax") == "jax"  # faiss is in the dev extra
     with pytest.raises(ValueError, match="apply to the JAX search backend"):
         search(queries, database, k=3, query_block=4, backend="faiss")
@@ -75,10 +72,9 @@ def test_float16_memory_mapped_database_keeps_the_neighbours(tmp_path):
     stored = store.close()
     assert stored.dtype == np.float16 and isinstance(stored, np.memmap)
     queries = centres[::7] + rng.normal(size=(len(centres[::7]), 32)) * 0.01
-    _, from_float16 = search(queries, stored, k=5, chunk_size=50)
-    _, from_float32 = search(queries, database, k=5, chunk_size=50)
-    np.testing.assert_array_equal(from_float16, from_float32)
-    assert (from_float16[:, 0] == np.arange(0, 300, 7)).all()
+    from_float16 = search(queries, stored, k=5, chunk_size=50)
+    assert_same_neighbours(from_float16, search(queries, database, k=5, chunk_size=50), rtol=1e-3)  # float16's error
+    assert (from_float16[1][:, 0] == np.arange(0, 300, 7)).all()
     _, from_slice = search(queries[3:], stored[21:], k=2, chunk_size=50)  # a slice of the mapping
     assert (from_slice[:, 0] == np.arange(21, 300, 7) - 21).all()
 
