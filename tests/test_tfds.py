@@ -121,3 +121,17 @@ def test_a_build_from_a_folder_missing_an_image_or_a_column_fails_naming_it(gsv,
     assert "London.csv: missing column(s) ['panoid']" in capsys.readouterr().err
     with pytest.raises(DatasetError, match="not a TFDS build"):
         RecordImages(tmp_path / "gsv")
+
+
+def test_without_tensorflow_datasets_the_command_names_the_extra(tmp_path):
+    from unipr3d_jax.data.build_tfds import DATASETS
+    from unipr3d_jax.data.tfds_builders import BUILDERS
+
+    assert tuple(BUILDERS) == DATASETS
+    (tmp_path / "msls").mkdir()
+    script = ("import runpy, sys; sys.modules['tensorflow_datasets'] = None; sys.argv[0] = 'build_tfds'; "
+              "runpy.run_module('unipr3d_jax.data.build_tfds', run_name='__main__')")
+    finished = subprocess.run([sys.executable, "-c", script, "msls", "--manual-dir", str(tmp_path / "msls"),
+                               "--data-dir", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert finished.returncode == 1 and "Traceback" not in finished.stderr, finished.stderr[-2000:]
+    assert "pip install 'unipr3d-jax[tfds]'" in finished.stderr

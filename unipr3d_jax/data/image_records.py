@@ -16,6 +16,15 @@ PATHS_FILE = "paths.txt"
 SPLIT = "train"
 
 
+def import_tfds():
+    """tensorflow_datasets, or an error naming the extra that installs it."""
+    try:
+        import tensorflow_datasets
+    except ImportError as error:
+        raise DatasetError("TFDS builds need tensorflow-datasets: pip install 'unipr3d-jax[tfds]'") from error
+    return tensorflow_datasets
+
+
 class RecordImages:
     """A TFDS build's images by relative path; opened lazily, so it pickles into grain's worker processes."""
 
@@ -42,8 +51,7 @@ class RecordImages:
     def _open(self):
         """The records, opened on the first image read (checking for a training set needs only the paths)."""
         if self._source is None:
-            import tensorflow_datasets as tfds
-
+            tfds = import_tfds()
             builder = tfds.builder_from_directory(str(self.directory))
             self._source = builder.as_data_source(SPLIT, decoders={"image": tfds.decode.SkipDecoding()})
             if len(self._source) != len(self._paths()):
