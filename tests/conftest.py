@@ -3,8 +3,10 @@ import os
 import shutil
 import tempfile
 
-# Before JAX initialises: 8 simulated CPU devices for sharding tests.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+# Before JAX initialises: 8 simulated CPU devices for sharding tests, after any flags given (the test workers
+# inherit them already set). `XLA_FLAGS=--xla_cpu_max_isa=AVX make test-numerics` checks another CPU's code.
+if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
 # One compilation cache for the whole run, inherited by the test workers, the training subprocesses and the notebook
 # kernels: the same tiny programs compiled again elsewhere are read back instead (compiles dominate the suite).
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:

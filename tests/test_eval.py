@@ -4,6 +4,7 @@ code."""
 
 import functools
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -95,6 +96,8 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
     finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
     assert finished.returncode == 0, finished.stderr[-3000:]
     assert "tokyo247" in finished.stdout and "R@1" in finished.stdout
+    # Quiet by default: no INFO line of JAX, Orbax or faiss (absl's format: I<month><day> <time> ...).
+    assert not re.search(r"^I\d{4} ", finished.stderr, re.M) and "swigfaiss" not in finished.stderr, finished.stderr
     results = json.loads((tmp_path / "out" / "results.json").read_text())
     stored = results["tokyo247"]
     assert {k: results["folders"][f"R@{k}"] for k in (1, 5, 10)} == {k: stored[f"R@{k}"] for k in (1, 5, 10)}

@@ -58,17 +58,57 @@ def add_batch_size(parser: argparse.ArgumentParser, default: int) -> None:
                         help=f"items per batch (default {default})")
 
 
+def _with_recipe_paths(argv: list[str]) -> list[str]:
+    """`--config seq5:bf16` (a packaged recipe's name) as `--config /its/path/seq5.py:bf16`."""
+    from unipr3d_jax.config_files import resolve_config
+
+    argv = list(argv)
+    for i, arg in enumerate(argv):
+        if arg.startswith("--config="):
+            argv[i] = "--config=" + resolve_config(arg[len("--config="):])
+        elif arg == "--config" and i + 1 < len(argv):
+            argv[i + 1] = resolve_config(argv[i + 1])
+    return argv
+
+
 def parse_config_flags(argv: list[str]) -> list[str]:
-    """absl's flag parsing for the commands configured by `--config file.py --config.<key>=<value>`, with one error
-    line instead of a traceback for an unknown key or a value of the wrong type."""
+    """absl's flag parsing for the commands configured by `--config file.py[:variant]` or `--config recipe[:variant]`
+    and `--config.<key>=<value>`, with one error line instead of a traceback for a missing config file, an unknown
+    key or a value of the wrong type. The libraries' INFO logging (JAX, Orbax, faiss) stays off unless absl's own
+    `--verbosity=0` (or `-v 0`) asks for it; their warnings and errors show."""
     import sys
 
-    from absl import flags
+    from absl import flags, logging
 
     try:
-        return flags.FLAGS(argv)
+        remaining = flags.FLAGS(_with_recipe_paths(argv))
+        if not flags.FLAGS["verbosity"].present:
+            logging.set_verbosity(logging.WARNING)
+        return remaining
+    except FileNotFoundError as error:
+        print(f"error: --config: {error}", file=sys.stderr)
     except (AttributeError, KeyError) as error:  # ml_collections' way of saying "no such key"
         print(f"error: --config: no setting named {str(error).strip(chr(34))} in the config file", file=sys.stderr)
     except (flags.Error, TypeError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
     sys.exit(2)
+
+
+def run_config_command(main, description: str, default_config: str | None = None) -> None:
+    """absl's `app.run(main)` for a command configured by `--config` (training, evaluation). `--help` prints
+    `description` and exits 0 (absl's short help lists none of these commands' settings, and exits 1);
+    `default_config` stands in when no `--config` is given."""
+    import sys
+
+    from absl import app
+
+    from unipr3d_jax.config_files import recipe_names
+
+    argv = list(sys.argv)
+    if any(a in ("-h", "--help") for a in argv[1:]):
+        print(f"{description.strip()}\n\nRecipes shipped with the package (--config NAME[:variant]): "
+              f"{', '.join(recipe_names())}. absl's own flags: --helpfull.")
+        sys.exit(0)
+    if default_config and not any(a == "--config" or a.startswith("--config=") for a in argv[1:]):
+        argv[1:1] = [f"--config={default_config}"]  # parse_config_flags finds the recipe
+    app.run(main, argv=argv, flags_parser=parse_config_flags)

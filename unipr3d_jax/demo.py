@@ -1,7 +1,7 @@
 """The whole system on a fresh machine: generate a street world in the MSLS format, evaluate an untrained UniPR-3D,
 train it on sequences of 5 (configs/demo.py), evaluate it again, and print both tables.
 
-    python -m unipr3d_jax.demo [--config configs/demo.py] [--workdir runs/demo]
+    python -m unipr3d_jax.demo [--config demo] [--workdir runs/demo]       # or unipr3d-demo
 
 Evaluation uses the MSLS val protocol on the held-out cities (cph, sf): day database, queries from a traversal
 under other conditions (night, autumn, rain, winter, dusk), positives within 25 m. A second call reuses the world
@@ -27,7 +27,7 @@ from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
 from unipr3d_jax.inference import Describer
 
-CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
+CONFIG = "demo"  # the packaged configs/demo.py
 TABLE_KS = (1, 5, 10)
 
 
@@ -68,7 +68,8 @@ def format_tables(before: dict, after: dict) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.demo", description=__doc__.split("\n")[0])
-    parser.add_argument("--config", type=Path, default=CONFIG, help="training config (default: configs/demo.py)")
+    parser.add_argument("--config", default=CONFIG,
+                        help="training config: a file or a packaged recipe's name (default: demo, configs/demo.py)")
     parser.add_argument("--workdir", type=Path, default=Path("runs/demo"))
     parser.add_argument("--train-frames", type=positive_int, default=40, help="frames per traversal of a training city")
     parser.add_argument("--val-frames", type=positive_int, default=120,

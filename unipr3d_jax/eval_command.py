@@ -6,7 +6,8 @@
         --config.queries_folder=mine/queries --config.positive_radius=25 --config.checkpoint=...
     unipr3d-eval ...                 # the same, installed as a console script
 
-The `--config` file defaults to the repository's configs/eval.py.
+The `--config` file defaults to the recipe `eval` (configs/eval.py, shipped in the package); any packaged recipe
+can be named instead of a path, e.g. `--config eval:nordland`.
 
 Every device describes the items; with --config.distributed.enabled=True (on every host, as for train.py) every
 process encodes its share and process 0 searches and writes the results.
@@ -23,7 +24,7 @@ import numpy as np
 from absl import app
 from ml_collections import config_flags
 
-from unipr3d_jax.cli import parse_config_flags
+from unipr3d_jax.cli import run_config_command
 from unipr3d_jax.data import vg_format
 from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
 from unipr3d_jax.evaluation import (
@@ -40,8 +41,8 @@ from unipr3d_jax.retrieval import SEARCH_BACKENDS, STORE_DTYPES
 from unipr3d_jax.sharding import initialize_distributed
 
 OWN_FOLDERS = "folders"  # datasets=folders: config.database_folder and config.queries_folder
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "eval.py"
-# No default here: config_flags would read the command line at import. console_main adds the default file instead.
+DEFAULT_CONFIG = "eval"  # the packaged configs/eval.py
+# No default here: config_flags would read the command line at import. console_main adds the default recipe.
 _CONFIG = config_flags.DEFINE_config_file("config", None, f"evaluation settings (default {DEFAULT_CONFIG})")
 
 
@@ -162,7 +163,4 @@ def main(argv) -> int:
 
 
 def console_main() -> None:
-    argv = list(sys.argv)
-    if not any(a == "--config" or a.startswith("--config=") for a in argv[1:]):
-        argv[1:1] = [f"--config={DEFAULT_CONFIG}"]
-    app.run(main, argv=argv, flags_parser=parse_config_flags)
+    run_config_command(main, __doc__, DEFAULT_CONFIG)

@@ -2,7 +2,8 @@
 `unipr3d-train`, the same command installed as a console script).
 
 A variant goes after a colon (`configs/seq5.py:two_stage`, several comma-separated); any setting can be
-overridden with `--config.<key>=<value>`. Running the same command again resumes from the workdir's latest
+overridden with `--config.<key>=<value>`. The recipes of configs/ ship in the package and can be named instead of a
+path: `unipr3d-train --config seq5:bf16`. Running the same command again resumes from the workdir's latest
 checkpoint. SIGTERM saves a checkpoint at the next step and exits with status 143.
 """
 
@@ -10,21 +11,20 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, logging
+from absl import app
 from ml_collections import config_flags
 
-from unipr3d_jax.cli import parse_config_flags
+from unipr3d_jax.cli import run_config_command
 from unipr3d_jax.training.loop import INTERRUPTED, train
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "training settings (configs/seq5.py, configs/single_gsv.py)")
+_CONFIG = config_flags.DEFINE_config_file("config", None, "training settings: a file (configs/seq5.py) or a packaged recipe (seq5, single_gsv)")
 
 
 def main(argv) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     if _CONFIG.value is None:
-        raise app.UsageError("--config is required, e.g. --config configs/seq5.py")
-    logging.set_verbosity(logging.WARNING)  # Orbax reports every save at INFO
+        raise app.UsageError("--config is required, e.g. --config configs/seq5.py or --config seq5")
     try:
         result = train(_CONFIG.value)
     except (ValueError, OSError) as error:  # settings (ConfigError), data, weights, a disk that refuses a checkpoint
@@ -35,4 +35,4 @@ def main(argv) -> int:
 
 
 def console_main() -> None:
-    app.run(main, flags_parser=parse_config_flags)
+    run_config_command(main, __doc__)
