@@ -8,6 +8,7 @@ from numerics import FLOAT32_ATOL
 
 from unipr3d_jax import init_backbone, load_backbone, preset
 from unipr3d_jax.attention import dot_product_attention
+from unipr3d_jax.backbone import resolve_layers
 from unipr3d_jax.images import check_image_range
 
 
@@ -65,10 +66,12 @@ def test_frame_mask_is_checked(backbone):
 def test_layer_selection(backbone):
     model, variables = backbone
     images = _images(1, 2)
-    everything = model.apply(variables, images, return_layers="all")["layers"]
-    for selection, expected in ((None, everything[-1:]), ((1, 0), everything[::-1]), ([-2], everything[:1])):
-        got = model.apply(variables, images, return_layers=selection)["layers"]  # another program than "all"
+    apply = jax.jit(model.apply, static_argnames="return_layers")
+    everything = apply(variables, images, return_layers="all")["layers"]
+    for selection, expected in ((None, everything[-1:]), ((1, 0), everything[::-1]), ((-2,), everything[:1])):
+        got = apply(variables, images, return_layers=selection)["layers"]  # another program than "all"
         np.testing.assert_allclose(got, expected, rtol=0, atol=FLOAT32_ATOL, err_msg=str(selection))
+    assert resolve_layers([-2], 2) == (0,)  # any sequence
     with pytest.raises(ValueError, match="not a layer index"):
         model.apply(variables, images, return_layers=(2,))
 

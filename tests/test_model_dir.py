@@ -25,7 +25,7 @@ def test_a_directory_written_before_versioning_gives_the_same_descriptors(fixtur
     legacy = fixtures_dir / "model_dir_v0"
     model, variables = load_unipr3d(legacy / "unipr3d_tiny")
     expected = np.load(legacy / "descriptors.npz")
-    got = np.asarray(model.apply(variables, expected["images"]))
+    got = np.asarray(jax.jit(model.apply)(variables, expected["images"]))  # one compilation, not one per operation
     np.testing.assert_allclose(got, expected["descriptors"], rtol=0, atol=FLOAT32_ATOL)  # computed on another CPU
 
 

@@ -1,8 +1,8 @@
 """Two hosts on one machine (about 90 s; the suite runs it through tests/test_multiprocess_training.py): two JAX
 processes, one CPU device each, connected through jax.distributed (gloo), train the tiny recipe with cached mining
-and validation on msls_val_seq (every process describes its share); the losses, the validation recalls and the
-exported parameters must equal those of one process with two devices. (tests/test_multiprocess_eval.py checks
-eval.py the same way.)
+and validation on msls_val_seq (every process describes its share); the losses and the exported parameters must
+equal those of one process with two devices within float32 rounding (the programs differ), and the validation
+recalls must be the same. (tests/test_multiprocess_eval.py checks eval.py the same way.)
 
     .venv/bin/python tests/manual/two_hosts.py SCRATCH_DIR
 """
@@ -19,6 +19,7 @@ from flax import traverse_util
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
 from fakes.network import free_port  # noqa: E402
+from numerics import FLOAT32_ATOL  # noqa: E402
 
 
 def _command(root: Path, workdir: Path, *extra: str) -> list[str]:
@@ -61,7 +62,8 @@ def main(out: Path) -> int:
     param_gap = max(float(np.abs(params[0][k] - params[1][k]).max()) for k in params[0])
     print(f"losses {losses[0]}\nvalidation {recalls[0]}\nlargest loss difference {loss_gap}, largest parameter "
           f"difference {param_gap}, same validation recalls: {recalls[0] == recalls[1]}")
-    return 0 if loss_gap == 0 and param_gap == 0 and recalls[0] == recalls[1] and recalls[0] else 1
+    close = loss_gap <= FLOAT32_ATOL and param_gap <= FLOAT32_ATOL
+    return 0 if close and recalls[0] == recalls[1] and recalls[0] else 1
 
 
 if __name__ == "__main__":
