@@ -78,3 +78,37 @@ def test_onnx_export_of_a_full_width_model_at_depth_one(tmp_path, capsys):
 def test_export_needs_a_known_format(tiny_model, capsys):
     with pytest.raises(SystemExit):
         main([str(tiny_model), "x", "--format", "tflite"])
+
+
+def test_an_existing_output_is_kept_unless_overwrite_and_the_checkpoint_never(tiny_model, tmp_path, capsys):
+    out = tmp_path / "model.onnx"
+    out.write_bytes(b"someone's file")
+    assert main([str(tiny_model), str(out), "--format", "onnx"]) == 1
+    assert f"{out}: already exists; choose a new output or pass --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == b"someone's file"
+    for target in (tiny_model, tiny_model / "variables"):  # the checkpoint, or a folder inside it
+        assert main([str(tiny_model), str(target), "--format", "stablehlo", "--overwrite"]) == 1
+        assert "is, or holds, the checkpoint being exported" in capsys.readouterr().err
+    assert (tiny_model / "config.json").is_file()
+
+
+def test_a_failed_export_leaves_nothing_and_an_overwrite_replaces_whole(tiny_model, tmp_path, capsys, monkeypatch):
+    from unipr3d_jax import export as export_module
+
+    out = tmp_path / "hlo"
+    out.mkdir()
+    (out / "old.txt").write_text("an earlier export")
+
+    def disk_full(model, variables, staged, shape):
+        staged.mkdir()
+        (staged / "program.bin").write_bytes(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(export_module, "export_stablehlo", disk_full)
+    assert main([str(tiny_model), str(out), "--format", "stablehlo", "--image-size", "28x28", "--overwrite"]) == 1
+    assert "No space left on device" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hlo"] and (out / "old.txt").is_file()
+    monkeypatch.undo()
+    assert main([str(tiny_model), str(out), "--format", "stablehlo", "--image-size", "42x56", "--overwrite"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["program.bin", "weights.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hlo"]

@@ -6,7 +6,9 @@
 
 Both take float32 images (batch, frames, height, width, 3) in [0, 1] and give float32 descriptors (batch, D). The
 batch, the number of frames and the image size are fixed at export time; export once per shape you serve. The
-exports compute in float32 and hold no frame mask (every frame is real) and no dropout.
+exports compute in float32 and hold no frame mask (every frame is real) and no dropout. An existing output is
+refused unless `--overwrite` is given (never the checkpoint itself); the export is written beside the output under a
+temporary name and moved into place once complete, so a failure leaves nothing behind.
 
 - ONNX: the weights are constants of the graph (in `<name>.data` beside it when they exceed protobuf's 2 GB).
 - StableHLO: a folder with `program.bin` (`jax.export.Exported.serialize()`) and `weights.safetensors` (the
@@ -21,7 +23,10 @@ exports compute in float32 and hold no frame mask (every frame is real) and no d
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -96,22 +101,64 @@ def run_stablehlo(folder: Path, images: np.ndarray) -> np.ndarray:
     return np.asarray(exported.call([weights[k] for k in sorted(weights)], images))
 
 
-def export(checkpoint, out, fmt: str, frames: int, size_hw, batch_size: int = 1, seed: int = 0) -> dict:
+def _outputs(out: Path, fmt: str) -> list[Path]:
+    return [out, out.with_name(f"{out.name}.data")] if fmt == "onnx" else [out]
+
+
+def check_output(out, checkpoint, fmt: str, overwrite: bool = False) -> Path:
+    """`out` as an absolute path, after refusing an existing output (unless `overwrite`) and the checkpoint itself."""
+    out = Path(out).absolute()
+    if not str(checkpoint).startswith("hf://"):
+        source = Path(checkpoint).absolute().resolve()
+        for path in _outputs(out, fmt):
+            if path.resolve() == source or source in path.resolve().parents or path.resolve() in source.parents:
+                raise ValueError(f"{path}: is, or holds, the checkpoint being exported; choose another output")
+    existing = [str(p) for p in _outputs(out, fmt) if p.exists() or p.is_symlink()]
+    if existing and not overwrite:
+        raise FileExistsError(f"{', '.join(existing)}: already exists; choose a new output or pass --overwrite")
+    return out
+
+
+@contextlib.contextmanager
+def _staged(out: Path):
+    """Where to write the export (a path in a fresh folder beside `out`, under `out`'s name); once the block ends
+    without error, what was written there replaces its namesakes beside `out`. The folder is removed either way."""
+    staging = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        yield staging / out.name
+        for entry in sorted(staging.iterdir()):
+            target = out.parent / entry.name
+            if target.is_dir() and not target.is_symlink():  # a folder cannot be replaced by one rename
+                aside = staging.with_name(f"{staging.name}-replaced")
+                target.rename(aside)
+                entry.rename(target)
+                shutil.rmtree(aside)
+            else:
+                os.replace(entry, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def export(checkpoint, out, fmt: str, frames: int, size_hw, batch_size: int = 1, seed: int = 0,
+           overwrite: bool = False) -> dict:
     """Exports, runs the export and the JAX model on the same random images, and returns what it measured."""
     from unipr3d_jax import load_unipr3d
 
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
+    out = check_output(out, checkpoint, fmt, overwrite)  # before loading: that takes minutes at full size
     model, variables = load_unipr3d(checkpoint, compute_dtype="float32")
     shape = (batch_size, frames, *size_hw, 3)
     images = np.random.default_rng(seed).uniform(size=shape).astype(np.float32)
-    with jax.default_matmul_precision("highest"):
+    with jax.default_matmul_precision("highest"), _staged(out) as staged:
         if fmt == "onnx":
-            export_onnx(model, variables, Path(out), shape)
-            got = run_onnx(Path(out), images)
+            export_onnx(model, variables, staged, shape)
+            got = run_onnx(staged, images)
         else:
-            export_stablehlo(model, variables, Path(out), shape)
-            got = run_stablehlo(Path(out), images)
+            export_stablehlo(model, variables, staged, shape)
+            got = run_stablehlo(staged, images)
         expected = np.asarray(jax.jit(descriptor_function(model, variables))(images))
     return {"format": fmt, "input_shape": list(shape), "descriptor_dim": int(expected.shape[1]),
             "max_abs_difference": float(np.abs(got - expected).max())}
@@ -125,9 +172,11 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=positive_int, default=1, help="frames per item, fixed in the export")
     add_image_size(parser, (392, 518))
     add_batch_size(parser, 1)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output (never the checkpoint)")
     args = parser.parse_args(argv)
     try:
-        report = export(args.checkpoint, args.out, args.format, args.frames, args.image_size, args.batch_size)
+        report = export(args.checkpoint, args.out, args.format, args.frames, args.image_size, args.batch_size,
+                        overwrite=args.overwrite)
     except (ValueError, OSError, NotImplementedError) as error:  # NotImplementedError: an operator jax2onnx lacks
         print(f"error: {first_line(error)}", file=sys.stderr)
         return 1
