@@ -1,6 +1,8 @@
 """Place search over users' own images: build, append, query, refusal of another model's index."""
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +97,28 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     capsys.readouterr()
     assert main(["query", "--index", str(index), "--images", str(root / "new"), "--checkpoint", str(other)]) == 1
     assert "built by another model" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_build_while_another_runs_is_refused_and_sequential_builds_keep_every_item(setup, capsys):
+    root, index = setup, setup / "index_locked"
+    build = ["build", "--index", str(index), "--checkpoint", str(root / "model"), "--image-size", SIZE]
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; "
+                               "from unipr3d_jax.folder_lock import FolderLock; "
+                               "from unipr3d_jax.place_index import BUILD_LOCK; "
+                               "lock = FolderLock(sys.argv[1], BUILD_LOCK, 'a running place index build', ''); "
+                               "lock.acquire(); print('held', flush=True); time.sleep(120)", str(index)],
+                              stdout=subprocess.PIPE, text=True)  # another process, in the middle of its build
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert main([*build, "--images", str(root / "walk1")]) == 1
+        assert f"{index} is in use by a running place index build (pid {holder.pid})" in capsys.readouterr().err
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not (index / "index.json").exists()
+    assert main([*build, "--images", str(root / "walk1")]) == 0 and main([*build, "--images", str(root / "walk2")]) == 0
+    assert [Path(e["item"][0]).parent.name for e in read_index(index)[0]["entries"]] == ["walk1"] * 6 + ["walk2"] * 4
 
 
 class _Killed(Exception):

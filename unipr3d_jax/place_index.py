@@ -26,11 +26,13 @@ from unipr3d_jax.data.records import DatasetError
 from unipr3d_jax.data.sequences import anchor_first
 from unipr3d_jax.data.tables import as_numbers, read_csv
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES, VG_NAME_FIELDS, utm_of
+from unipr3d_jax.folder_lock import FolderLock
 from unipr3d_jax.match_grids import write_match_grid
 from unipr3d_jax.retrieval import search
 
 INDEX_FILE = "index.json"
 LEGACY_DESCRIPTORS = "descriptors.npy"  # indexes built before descriptors files were numbered
+BUILD_LOCK = "build.lock"  # held by the build running on the index
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
 EARTH_RADIUS = 6371000.0
 
@@ -127,6 +129,14 @@ def _item_position(item, positions):
 
 
 def build(args) -> int:
+    """One build at a time per index (a second is refused naming the first): each appends to what the last left."""
+    lock = FolderLock(Path(args.index), BUILD_LOCK, "a running place index build",
+                      "wait for it to finish, then build again to append")
+    with lock:
+        return _build(args)
+
+
+def _build(args) -> int:
     from unipr3d_jax import load_unipr3d
 
     model, variables = load_unipr3d(args.checkpoint)

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 from pathlib import Path
 
+from unipr3d_jax.folder_lock import FolderInUse, FolderLock
 from unipr3d_jax.training.settings import ConfigError
 
 LOCK_FILE = "train.lock"
@@ -18,36 +17,17 @@ SAFE_TO_CHANGE = ("max_steps", "max_bad_steps", "log_every_steps", "checkpoint."
                   "data.source", "data.tfds_dir")  # the same images, from the folder or from its TFDS build
 
 
-class WorkdirLock:
-    """An exclusive `flock` on <workdir>/train.lock, released when the process exits however it exits (so a lock
-    left by a killed run is no lock). The file records the holder's pid for the message a second run gets."""
+class WorkdirLock(FolderLock):
+    """One running train.py per workdir (<workdir>/train.lock); a second one is refused as a ConfigError."""
 
     def __init__(self, workdir: Path):
-        self.path = Path(workdir) / LOCK_FILE
-        self._file = None
+        super().__init__(workdir, LOCK_FILE, "a running train.py", "wait for it to finish or choose another workdir")
 
     def acquire(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(self.path, "a+")
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            handle.close()
-            raise ConfigError(f"config.workdir: {self.path.parent} is in use by a running train.py (pid {holder}); "
-                              "wait for it to finish or choose another workdir") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        self._file = handle
-
-    def release(self) -> None:
-        if self._file is not None:
-            fcntl.flock(self._file, fcntl.LOCK_UN)
-            self._file.close()
-            self._file = None
+            super().acquire()
+        except FolderInUse as error:
+            raise ConfigError(f"config.workdir: {error}") from None
 
 
 def _flatten(values, prefix: str = "") -> dict:
