@@ -291,3 +291,18 @@ def test_bad_positions_are_refused_naming_the_row(tmp_path):
         read_positions(tmp_path / "walk.csv")
     (tmp_path / "walk.csv").write_text("name,x,y\na.jpg,0,0\nb.jpg,3,4\n")
     assert read_positions(tmp_path / "walk.csv") == {"a.jpg": (0.0, 0.0), "b.jpg": (3.0, 4.0)}
+
+
+@pytest.mark.parametrize("address, timeout, problem", [
+    ("localhost:notaport", 120, "expected host:port with a port in 1-65535, got 'localhost:notaport'"),
+    (None, 3, "process 1 of 2 did not join localhost:"),  # nobody listens: process 0 never came up
+])
+def test_distributed_start_up_fails_fast_with_one_line(tmp_path, address, timeout, problem):
+    from fakes.network import free_port
+
+    address = address or f"localhost:{free_port()}"
+    finished = _eval(tmp_path, "--config.descriptors=unused.npz", "--config.distributed.enabled=True",
+                     f"--config.distributed.coordinator_address={address}", "--config.distributed.num_processes=2",
+                     "--config.distributed.process_id=1", f"--config.distributed.initialization_timeout={timeout}")
+    assert finished.returncode == 2 and problem in finished.stderr, finished.stderr[-2000:]
+    assert "Traceback" not in finished.stderr and "Check failure" not in finished.stderr

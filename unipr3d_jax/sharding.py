@@ -8,13 +8,19 @@ global batch that its own devices hold.
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
+
 import jax
 import numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 DATA, MODEL = "data", "model"
 # A config's `distributed` section (train.py and eval.py): see `initialize_distributed`.
-DISTRIBUTED_DEFAULTS = dict(enabled=False, coordinator_address="", num_processes=0, process_id=-1)
+# initialization_timeout: seconds for every process to join; then one error line and exit status 2.
+DISTRIBUTED_DEFAULTS = dict(enabled=False, coordinator_address="", num_processes=0, process_id=-1,
+                            initialization_timeout=120)
 
 
 def make_mesh(model_axis: int = 1, devices=None) -> jax.sharding.Mesh:
@@ -94,6 +100,33 @@ def initialize_distributed(settings) -> None:
         return
     explicit = {}
     if settings.coordinator_address:
+        check_coordinator_address(settings.coordinator_address)  # JAX crashes on some malformed ones
         explicit = dict(coordinator_address=settings.coordinator_address, num_processes=settings.num_processes,
                         process_id=settings.process_id)
-    jax.distributed.initialize(**explicit)
+    timeout = settings.get("initialization_timeout", DISTRIBUTED_DEFAULTS["initialization_timeout"])
+    if isinstance(timeout, bool) or not isinstance(timeout, int) or timeout < 1:
+        raise ValueError(f"config.distributed.initialization_timeout: expected whole seconds >= 1, got {timeout!r}")
+    # JAX aborts the process when its own timeout expires (no exception to catch): ours comes first.
+    watchdog = threading.Timer(timeout, _not_joined, args=(settings, timeout))
+    watchdog.daemon = True
+    watchdog.start()
+    try:
+        jax.distributed.initialize(**explicit, initialization_timeout=timeout + 60)
+    finally:
+        watchdog.cancel()
+
+
+def check_coordinator_address(address: str) -> None:
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"config.distributed.coordinator_address: expected host:port with a port in 1-65535, got "
+                         f"{address!r}")
+
+
+def _not_joined(settings, timeout: int) -> None:
+    where = settings.coordinator_address or "the coordinator found automatically"
+    print(f"error: config.distributed: process {settings.process_id} of {settings.num_processes} did not join "
+          f"{where} within {timeout} s (config.distributed.initialization_timeout); check that every process runs "
+          "with the same coordinator_address and num_processes, that process 0 is up, and that its port is "
+          "reachable from here", file=sys.stderr, flush=True)
+    os._exit(2)

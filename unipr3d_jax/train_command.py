@@ -17,7 +17,8 @@ from ml_collections import config_flags
 from unipr3d_jax.cli import run_config_command
 from unipr3d_jax.training.loop import INTERRUPTED, train
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "training settings: a file (configs/seq5.py) or a packaged recipe (seq5, single_gsv)")
+_CONFIG = config_flags.DEFINE_config_file("config", None,
+                                          "training settings: a file (configs/seq5.py) or a packaged recipe (seq5)")
 
 
 def main(argv) -> int:
