@@ -53,7 +53,7 @@ def main() -> None:
         write_gsv_cities(folder, cities=CITIES, places=args.images // (4 * len(CITIES)), size_hw=(480, 640),
                          workers=2)
         start = time.perf_counter()
-        built = build("gsv_cities", folder, Path(tmp) / "tfds")
+        built, _ = build("gsv_cities", folder, Path(tmp) / "tfds")
         build_s = time.perf_counter() - start
         shards = sorted(built.glob("*.array_record-*"))
         folder_bytes = sum(p.stat().st_size for p in (folder / "Images").rglob("*.jpg"))

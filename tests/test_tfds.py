@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from unipr3d_jax.data import DatasetError
+from unipr3d_jax.data.build_tfds import build
 from unipr3d_jax.data.build_tfds import main as build_main
 from unipr3d_jax.data.gsv_cities import gsv_places
 from unipr3d_jax.data.image_records import RecordImages
@@ -135,3 +136,21 @@ def test_without_tensorflow_datasets_the_command_names_the_extra(tmp_path):
                                "--data-dir", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert finished.returncode == 1 and "Traceback" not in finished.stderr, finished.stderr[-2000:]
     assert "pip install 'unipr3d-jax[tfds]'" in finished.stderr
+
+
+def test_a_rebuild_reuses_an_identical_build_and_refuses_a_stale_one(tmp_path):
+    write_gsv_cities(tmp_path / "gsv", cities=("London",), places=4, size_hw=(42, 56))
+    assert build_main(["gsv_cities", "--manual-dir", str(tmp_path / "gsv"), "--data-dir", str(tmp_path / "b")]) == 0
+    built = tmp_path / "b" / "gsv_cities" / "1.0.0"
+    stamp = (built / "tables" / "paths.txt").stat().st_mtime_ns
+    assert build_main(["gsv_cities", "--manual-dir", str(tmp_path / "gsv"), "--data-dir", str(tmp_path / "b")]) == 0
+    assert (built / "tables" / "paths.txt").stat().st_mtime_ns == stamp  # nothing rewritten
+    table = tmp_path / "gsv" / "Dataframes" / "London.csv"
+    lines = table.read_text().splitlines()
+    table.write_text("\n".join(lines[:-4]) + "\n")  # one place fewer
+    with pytest.raises(DatasetError, match=r"built earlier from other contents \(16 images then, 12 now; "
+                                           r"Dataframes/London.csv changed\)"):
+        build("gsv_cities", tmp_path / "gsv", tmp_path / "b")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="the dataset folder is empty"):
+        build("gsv_cities", tmp_path / "empty", tmp_path / "b")

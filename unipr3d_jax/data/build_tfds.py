@@ -17,24 +17,55 @@ import argparse
 import sys
 from pathlib import Path
 
-from unipr3d_jax.data.image_records import import_tfds
+from unipr3d_jax.data.image_records import PATHS_FILE, TABLES, import_tfds
 from unipr3d_jax.data.records import DatasetError
 
 DATASETS = ("gsv_cities", "msls")  # the keys of tfds_builders.BUILDERS
 
 
-def build(name: str, manual_dir, data_dir) -> Path:
-    """Builds `name` from the dataset folder `manual_dir` under `data_dir`; returns the build's folder."""
+def build(name: str, manual_dir, data_dir) -> tuple[Path, bool]:
+    """Builds `name` from the dataset folder `manual_dir` under `data_dir`; returns the build's folder and whether it
+    was built now (False: an earlier build of the same images and tables is there). An earlier build of other
+    contents is refused, naming what differs."""
     if name not in DATASETS:
         raise ValueError(f"unknown dataset {name!r}; choose from {list(DATASETS)}")
-    if not Path(manual_dir).is_dir():
+    manual_dir = Path(manual_dir)
+    if not manual_dir.is_dir():
         raise DatasetError(f"{manual_dir}: the dataset folder does not exist")
+    if not any(manual_dir.iterdir()):
+        raise DatasetError(f"{manual_dir}: the dataset folder is empty (expected the layout of docs/datasets.md)")
     tfds = import_tfds()
     from unipr3d_jax.data.tfds_builders import BUILDERS
 
     builder = BUILDERS[name](data_dir=str(data_dir), file_format="array_record")
+    target = Path(builder.data_path)
+    if target.exists():
+        differences = _differences(builder, manual_dir, target)
+        if differences:
+            raise DatasetError(f"{target}: built earlier from other contents ({'; '.join(differences)}); remove it "
+                               "to rebuild, or give another --data-dir")
+        return target, False
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
-    return Path(builder.data_path)
+    return target, True
+
+
+def _differences(builder, manual_dir: Path, target: Path) -> list[str]:
+    """What differs between the folder now and what the build at `target` was made from: the image paths and the
+    dataset's tables, byte for byte (the images themselves are not read again)."""
+    rows, tables = builder.rows(manual_dir)
+    paths = sorted(r["path"] for r in rows)
+    stored_paths = target / TABLES / PATHS_FILE
+    before = stored_paths.read_text().splitlines() if stored_paths.is_file() else []
+    differences = []
+    if len(paths) != len(before):
+        differences.append(f"{len(before)} images then, {len(paths)} now")
+    elif paths != before:
+        differences.append("other image paths")
+    for table in tables:
+        copy = target / TABLES / table.relative_to(manual_dir)
+        if not copy.is_file() or copy.read_bytes() != table.read_bytes():
+            differences.append(f"{table.relative_to(manual_dir)} changed")
+    return differences
 
 
 def main(argv=None) -> int:
@@ -44,11 +75,11 @@ def main(argv=None) -> int:
     parser.add_argument("--data-dir", required=True, help="where TFDS builds go (<data-dir>/<dataset>/<version>)")
     args = parser.parse_args(argv)
     try:
-        out = build(args.dataset, args.manual_dir, args.data_dir)
+        out, built = build(args.dataset, args.manual_dir, args.data_dir)
     except (ValueError, OSError) as error:  # DatasetError included: a missing image, table or column
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"{args.dataset}: built {out}")
+    print(f"{args.dataset}: {'built' if built else 'up to date (built earlier from the same images and tables)'} {out}")
     return 0
 
 
