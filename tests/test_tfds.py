@@ -154,3 +154,19 @@ def test_a_rebuild_reuses_an_identical_build_and_refuses_a_stale_one(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="the dataset folder is empty"):
         build("gsv_cities", tmp_path / "empty", tmp_path / "b")
+
+
+def test_a_damaged_shard_is_named_and_skipped_like_a_bad_image(tmp_path):
+    write_gsv_cities(tmp_path / "gsv", cities=("London",), places=6, size_hw=(42, 56))
+    built, _ = build("gsv_cities", tmp_path / "gsv", tmp_path / "b")
+    (shard,) = built.glob("*.array_record-*")
+    damaged = bytearray(shard.read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF  # one byte changed in the middle
+    shard.write_bytes(bytes(damaged))
+    records = RecordImages(built)
+    paths = (built / "tables" / "paths.txt").read_text().splitlines()
+    with pytest.raises(DatasetError, match=rf"{shard}: record \d+ \(Images/London/.*\) of the TFDS build {built} "
+                                           r"cannot be read \(Corrupted Riegeli"):
+        [records.image_bytes(p) for p in paths]
+    places = gsv_places(records.tables_root, ("London",), exists=records.has)
+    assert list(gsv_batches(places, records, SIZE, 2, seed=3, on_bad_image="skip")) == []  # all skipped, none made up

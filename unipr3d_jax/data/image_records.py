@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from unipr3d_jax.cli import first_line
 from unipr3d_jax.data.decode import check_model_size, decode_rgb, resize_rgb
 from unipr3d_jax.data.records import DatasetError
 
@@ -33,14 +34,14 @@ class RecordImages:
         if not (self.directory / "dataset_info.json").is_file() or not (self.tables_root / PATHS_FILE).is_file():
             raise DatasetError(f"{self.directory}: not a TFDS build of this project (expected dataset_info.json and "
                                f"{TABLES}/{PATHS_FILE}; build one with python -m unipr3d_jax.data.build_tfds)")
-        self._source = self._index = None
+        self._source = self._index = self._shards = None
 
     @property
     def tables_root(self) -> Path:
         return self.directory / TABLES
 
     def __getstate__(self):
-        return {"directory": self.directory, "_source": None, "_index": None}
+        return {"directory": self.directory, "_source": None, "_index": None, "_shards": None}
 
     def _paths(self) -> dict[str, int]:
         if self._index is None:
@@ -54,6 +55,8 @@ class RecordImages:
             tfds = import_tfds()
             builder = tfds.builder_from_directory(str(self.directory))
             self._source = builder.as_data_source(SPLIT, decoders={"image": tfds.decode.SkipDecoding()})
+            split = builder.info.splits[SPLIT]
+            self._shards = (np.cumsum(split.shard_lengths), list(split.filenames))
             if len(self._source) != len(self._paths()):
                 raise DatasetError(f"{self.directory}: {len(self._source)} records but {len(self._paths())} paths "
                                    "listed")
@@ -66,7 +69,14 @@ class RecordImages:
         source, index = self._open(), self._paths().get(path)
         if index is None:
             raise DatasetError(f"{self.directory}: no record of {path}")
-        record = source[index]
+        try:
+            record = source[index]
+        except (RuntimeError, ValueError, OSError) as error:  # Riegeli's word for a damaged shard: RuntimeError
+            ends, names = self._shards
+            shard = self.directory / names[int(np.searchsorted(ends, index, side="right"))]
+            raise DatasetError(f"{shard}: record {index} ({path}) of the TFDS build {self.directory} cannot be read "
+                               f"({first_line(error)}); the shard is damaged: rebuild it (python -m unipr3d_jax.data.build_tfds)"
+                               ) from error
         if record["path"].decode() != path:
             raise DatasetError(f"{self.directory}: record {index} holds {record['path'].decode()}, not {path}; the "
                                "build is damaged")
