@@ -248,6 +248,17 @@ def test_config_errors_name_the_key_to_fix(tmp_path, change, key):
         check_config(config, device_count=8)
 
 
+def test_hub_ids_pass_the_weights_check_as_the_loaders_take_them(tmp_path):
+    config = _load_config("configs/seq5.py", "")
+    config.data.root, config.validation.data_root, config.batch_size = str(tmp_path), str(tmp_path), 8
+    (tmp_path / "msls").mkdir()
+    config.init.backbone = "hf://facebook/VGGT-1B"
+    check_config(config, device_count=8)  # found (or refused) when loaded, as by the converter
+    config.init.backbone = "facebook/VGGT-1B"  # without the prefix: a path, which does not exist
+    with pytest.raises(ValueError, match="config.init.backbone: facebook/VGGT-1B does not exist"):
+        check_config(config, device_count=8)
+
+
 def test_a_run_starts_from_converted_weights_of_its_sizes_only(fixtures_dir):
     from unipr3d_jax.training.settings import ConfigError
 

@@ -14,6 +14,7 @@ from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS, SOURCES
 from unipr3d_jax.training.optimizer import SCHEDULES
 from unipr3d_jax.training.step import LOSSES
+from unipr3d_jax.weights.hub import HUB_PREFIX
 
 
 def base_config() -> ConfigDict:
@@ -170,7 +171,7 @@ def check_paths(config: ConfigDict) -> None:
                                "model.safetensors converted/vggt_1b), or set init.random=True to train from scratch")
     for key in ("backbone", "heads"):
         path = init[key]
-        if path and not Path(path).exists():
+        if path and not str(path).startswith(HUB_PREFIX) and not Path(path).exists():  # hub ids load as files do
             _fail(f"init.{key}", f"{path} does not exist")
     v = config.validation
     if v.dataset:
