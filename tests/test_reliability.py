@@ -306,3 +306,15 @@ def test_distributed_start_up_fails_fast_with_one_line(tmp_path, address, timeou
                      "--config.distributed.process_id=1", f"--config.distributed.initialization_timeout={timeout}")
     assert finished.returncode == 2 and problem in finished.stderr, finished.stderr[-2000:]
     assert "Traceback" not in finished.stderr and "Check failure" not in finished.stderr
+
+
+@pytest.mark.slow
+def test_a_failure_to_draw_predictions_keeps_the_results_and_is_reported_after_them(tmp_path):
+    # The precomputed descriptors' images are not on disk (data_root "unused"): drawing them fails, scoring not.
+    result = _eval(tmp_path, f"--config.descriptors={_nordland_descriptors(tmp_path)}", "--config.save_predictions=2")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "nordland" in result.stdout and "R@1" in result.stdout  # the table
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["nordland"]["num_queries"] == 2760
+    assert result.stderr.strip().splitlines()[-1].startswith(
+        f"error: the prediction images were not drawn (the results are saved in {tmp_path / 'eval' / 'results.json'}): "
+        "nordland: ")

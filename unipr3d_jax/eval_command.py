@@ -92,7 +92,7 @@ def run(config) -> dict:
     else:
         describer = _describer(config)
     ks, top_k = tuple(config.ks), max(config.top_k, *config.ks)
-    results = {}
+    results, not_drawn = {}, []
     for result_name, name, length in runs:
         start = time.perf_counter()
         places = _places(config, name, length)
@@ -107,16 +107,22 @@ def run(config) -> dict:
             continue
         np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
                  distances=outcome["distances"])
-        if config.save_predictions:
-            write_prediction_images(workdir / f"{result_name}_predictions", places,
-                                    outcome["predictions"][:, :max(ks)], config.save_predictions,
-                                    config.save_only_wrong)
         if name == "msls_challenge":
             write_challenge_submission(workdir / "msls_challenge_submission.txt", places, outcome["predictions"])
         results[result_name] = dict(outcome["metrics"], seconds=time.perf_counter() - start)
         save_results(workdir, results)  # after every dataset, so a long run keeps what it has
+        if config.save_predictions:  # pictures of the results: a failure here loses none of them
+            try:
+                write_prediction_images(workdir / f"{result_name}_predictions", places,
+                                        outcome["predictions"][:, :max(ks)], config.save_predictions,
+                                        config.save_only_wrong)
+            except (ValueError, OSError) as error:
+                not_drawn.append(f"{result_name}: {error}")
     if lead:
         print(format_table(results, ks))
+    if not_drawn:
+        raise OSError(f"the prediction images were not drawn (the results are saved in {workdir / 'results.json'}): "
+                      + "; ".join(not_drawn))
     return results
 
 
