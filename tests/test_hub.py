@@ -1,23 +1,34 @@
 """hf:// checkpoints, read offline from a cache laid out as huggingface_hub lays it out (no network in tests)."""
 
+import hashlib
 import os
 import shutil
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 
 
-def _fake_cache(cache, fixtures_dir):
-    """models--facebook--VGGT-1B with refs/main naming a snapshot whose model.safetensors links to a blob."""
+def _fake_cache(cache, fixtures_dir) -> Path:
+    """models--facebook--VGGT-1B with refs/main naming a snapshot whose model.safetensors links to a blob named by
+    its sha256 (a file in Git LFS); returns the blob."""
     repo = cache / "models--facebook--VGGT-1B"
     (repo / "blobs").mkdir(parents=True)
-    shutil.copy(fixtures_dir / "vggt_tiny.safetensors", repo / "blobs" / "e3b0c44298fc1c149afbf4c8996fb924")
+    source = fixtures_dir / "vggt_tiny.safetensors"
+    blob = repo / "blobs" / hashlib.sha256(source.read_bytes()).hexdigest()
+    shutil.copy(source, blob)
     (repo / "refs").mkdir()
     (repo / "refs" / "main").write_text(COMMIT)
     (repo / "snapshots" / COMMIT).mkdir(parents=True)
-    os.symlink("../../blobs/e3b0c44298fc1c149afbf4c8996fb924", repo / "snapshots" / COMMIT / "model.safetensors")
+    os.symlink(f"../../blobs/{blob.name}", repo / "snapshots" / COMMIT / "model.safetensors")
+    return blob
+
+
+def _hub_env(tmp_path):
+    return dict(os.environ, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(tmp_path / "cache"), HF_HOME=str(tmp_path / "home"),
+                XDG_CACHE_HOME=str(tmp_path / "xdg"))
 
 
 def test_loader_and_converter_read_hf_checkpoints_from_the_offline_cache(tmp_path, fixtures_dir):
@@ -36,7 +47,33 @@ def test_loader_and_converter_read_hf_checkpoints_from_the_offline_cache(tmp_pat
             load_backbone("hf://VGGT-1B")
         print("hub ok")
     """)
-    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(tmp_path / "cache"), HF_HOME=str(tmp_path / "home"))
-    finished = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    finished = subprocess.run([sys.executable, "-c", script], env=_hub_env(tmp_path), capture_output=True, text=True,
+                              timeout=300)
     assert finished.returncode == 0 and "hub ok" in finished.stdout, finished.stderr[-3000:]
     assert (tmp_path / "converted" / "config.json").is_file()
+
+
+def test_a_damaged_cached_file_is_refused_naming_it_and_a_sound_one_is_hashed_once(tmp_path, fixtures_dir):
+    blob = _fake_cache(tmp_path / "cache", fixtures_dir)
+    script = textwrap.dedent("""
+        import sys
+        from unipr3d_jax.weights.hub import checkpoint_path
+        try:
+            print("path", checkpoint_path("hf://facebook/VGGT-1B"))
+        except ValueError as error:
+            print("refused", error)
+    """)
+
+    def load():
+        return subprocess.run([sys.executable, "-c", script], env=_hub_env(tmp_path), capture_output=True, text=True,
+                              timeout=120, check=True).stdout
+
+    assert load().startswith("path ")
+    markers = list((tmp_path / "xdg" / "unipr3d_jax" / "verified_hub_blobs").iterdir())
+    assert [m.name for m in markers] == [blob.name]
+    damaged = bytearray(blob.read_bytes())
+    damaged[len(damaged) // 2] ^= 1  # one bit, the size and name unchanged
+    blob.write_bytes(bytes(damaged))
+    assert load().strip() == (f"refused {blob}: the cached copy of model.safetensors of facebook/VGGT-1B is damaged "
+                              f"(its sha256 is {hashlib.sha256(damaged).hexdigest()}, not the one its blob is named "
+                              "by); delete it to download it again")

@@ -1,10 +1,12 @@
 """Checkpoints named `hf://owner/name[/file]` come from the Hugging Face Hub through `huggingface_hub` (the `hub`
 extra): downloaded once into its cache, read from the cache offline (`HF_HUB_OFFLINE=1`). `file` defaults to
 model.safetensors, the file `facebook/VGGT-1B` holds (the released UniPR-3D checkpoints are files of
-`dtc111/UniPR-3D`: name them)."""
+`dtc111/UniPR-3D`: name them). A cached file is checked once against the digest its blob is named by (sha256 for
+files in Git LFS, Git's blob sha1 for the others), and again whenever the blob changes on disk."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -27,9 +29,44 @@ def checkpoint_path(src: str | os.PathLike) -> Path:
     except ImportError:
         raise ValueError(f"{text}: hf:// checkpoints need huggingface_hub: pip install 'unipr3d-jax[hub]'") from None
     try:
-        return Path(huggingface_hub.hf_hub_download(repo_id, filename))
+        path = Path(huggingface_hub.hf_hub_download(repo_id, filename))
     except LocalEntryNotFoundError as error:
         raise ValueError(f"{text}: {filename} of {repo_id} is not in the Hugging Face cache and cannot be "
                          f"downloaded now (offline: HF_HUB_OFFLINE, or no network): {error}") from None
     except HfHubHTTPError as error:
         raise ValueError(f"{text}: the Hugging Face Hub refused {filename} of {repo_id}: {error}") from None
+    check_blob(path, f"{filename} of {repo_id}")
+    return path
+
+
+def _verified_marker(blob: Path) -> Path:
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "unipr3d_jax" / "verified_hub_blobs" / blob.name
+
+
+def check_blob(path: Path, what: str) -> None:
+    """Refuses a cached file whose content does not hash to its blob's name; remembers a file that does (by its size
+    and modification time), so a multi-GB checkpoint is hashed once."""
+    blob = path.resolve()
+    stat = blob.stat()
+    stamp = f"{stat.st_size} {stat.st_mtime_ns}"
+    marker = _verified_marker(blob)
+    if marker.is_file() and marker.read_text() == stamp:
+        return
+    if len(blob.name) == 64:
+        digest, kind = hashlib.sha256(), "sha256"
+    elif len(blob.name) == 40:
+        digest, kind = hashlib.sha1(f"blob {stat.st_size}\0".encode()), "Git blob sha1"
+    else:
+        raise ValueError(f"{blob}: the cached blob of {what} is not named by a digest, so it cannot be checked")
+    with open(blob, "rb") as f:
+        while chunk := f.read(1 << 24):
+            digest.update(chunk)
+    if digest.hexdigest() != blob.name:
+        raise ValueError(f"{blob}: the cached copy of {what} is damaged (its {kind} is {digest.hexdigest()}, not the "
+                         "one its blob is named by); delete it to download it again")
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(stamp)
+    except OSError:  # a read-only home: checked again next time
+        pass
