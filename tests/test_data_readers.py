@@ -2,6 +2,7 @@
 by construction or computed by brute force over the fake metadata, not by the readers' code."""
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -345,3 +346,23 @@ def test_a_malformed_pittsburgh_struct_is_refused_naming_the_field(tmp_path, cha
     _write_pitts_mat(tmp_path / "datasets/pitts30k_test.mat", **values)
     with pytest.raises(DatasetError, match=re.escape(named)):
         pittsburgh(tmp_path, "pitts30k_test")
+
+
+def test_own_folders_read_every_decodable_format_and_name_what_they_leave_out(tmp_path, caplog):
+    from unipr3d_jax.data.decode import load_image
+    from unipr3d_jax.data.vg_format import own_folders
+
+    for i, suffix in enumerate((".jpg", ".png", ".bmp", ".webp", ".tiff")):
+        write_jpeg(tmp_path / "database" / vg_name(100.0 + i, 50.0).replace(".jpg", suffix), i)
+    write_jpeg(tmp_path / "queries" / vg_name(101.0, 50.0).replace(".jpg", ".webp"), 9)
+    (tmp_path / "database" / "notes.txt").write_text("not an image")
+    with caplog.at_level("WARNING"):
+        places = own_folders(tmp_path / "database", tmp_path / "queries")
+    assert sorted(Path(item[0]).suffix for item in places.database) == [".bmp", ".jpg", ".png", ".tiff", ".webp"]
+    assert "5 images; left out files of other kinds: 1 .txt" in caplog.text
+    image = load_image(places.root / places.queries[0][0], (28, 28))
+    assert image.shape == (28, 28, 3) and image.std() > 0
+    (tmp_path / "only_notes").mkdir()
+    (tmp_path / "only_notes" / "a.txt").write_text("")
+    with pytest.raises(DatasetError, match=r"no .jpg/.jpeg/.png/.bmp/.webp/.tif/.tiff images \(only 1 .txt\)"):
+        own_folders(tmp_path / "only_notes", tmp_path / "queries")

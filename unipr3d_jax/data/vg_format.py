@@ -6,8 +6,10 @@ fields: [1] UTM easting, [2] northing; filtered Nordland keeps its frame number 
 
 from __future__ import annotations
 
+import logging
 import math
 import os
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +18,10 @@ from unipr3d_jax.data.geometry import lax_sequence_positives, radius_positives
 from unipr3d_jax.data.records import DatasetError, PlaceSet, check_inside_root
 from unipr3d_jax.data.sequences import anchor_first, consecutive_windows
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")  # what the decoder reads
 VG_NAME_FIELDS = 16
 SF_XL_QUERIES = ("queries_v1", "queries_v2", "queries_night", "queries_occlusion")
+_log = logging.getLogger(__name__)
 
 
 def list_images(root: Path, folder: str) -> list[str]:
@@ -38,9 +41,15 @@ def list_images(root: Path, folder: str) -> list[str]:
         return paths
     if not directory.is_dir():
         raise DatasetError(f"{directory}: missing")
-    found = sorted(p for p in directory.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    files = [p for p in directory.rglob("*") if p.is_file()]
+    found = sorted(p for p in files if p.suffix.lower() in IMAGE_SUFFIXES)
+    others = Counter(p.suffix.lower() or "(no suffix)" for p in files if p.suffix.lower() not in IMAGE_SUFFIXES)
+    skipped = ", ".join(f"{count} {suffix}" for suffix, count in sorted(others.items()))
     if not found:
-        raise DatasetError(f"{directory}: no {'/'.join(IMAGE_SUFFIXES)} images")
+        raise DatasetError(f"{directory}: no {'/'.join(IMAGE_SUFFIXES)} images"
+                           + (f" (only {skipped})" if others else ""))
+    if others:
+        _log.warning("%s: %d images; left out files of other kinds: %s", directory, len(found), skipped)
     return [p.relative_to(root).as_posix() for p in found]
 
 
