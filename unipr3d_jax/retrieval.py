@@ -174,6 +174,26 @@ def _faiss_search(queries, database, k: int, chunk_size: int):
     return best_d, best_i
 
 
+def free_device_bytes(device) -> int:
+    """What `device` can still allocate: its allocator's limit less what is in use (accelerators), or the host's
+    available memory shared by the host's CPU devices (CPU devices report no allocator statistics)."""
+    stats = device.memory_stats()
+    if stats and "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+    available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    return available // len([d for d in jax.local_devices() if d.platform == device.platform])
+
+
+def check_resident_fit(shard_bytes: int, devices, shape) -> None:
+    """Refuses a resident database whose shard would take more than half of a device's free memory (the rest is
+    for the distances of a query block and the merge)."""
+    free = min(free_device_bytes(d) for d in devices)
+    if 2 * shard_bytes > free:
+        raise ValueError(f"search_mode 'resident': the database ({shape[0]:,} x {shape[1]}) needs "
+                         f"{shard_bytes / 2**30:.2f} GiB on each of {len(devices)} devices, over half of the "
+                         f"{free / 2**30:.2f} GiB free on the fullest; use search_mode 'stream' (any size)")
+
+
 def resident_search(queries, database, k: int, devices: Sequence | None = None, query_block: int = 1024):
     """The same result as `search`, with the database resident on `devices` (default: all local devices) in equal
     row shards (the last padded), queries `query_block` at a time.
@@ -187,6 +207,7 @@ def resident_search(queries, database, k: int, devices: Sequence | None = None, 
     devices = list(devices) if devices is not None else jax.local_devices()
     mesh = Mesh(np.asarray(devices), ("database",))
     shard_rows = max(-(-num_database // len(devices)), k)
+    check_resident_fit(shard_rows * dim * np.dtype(database.dtype).itemsize, devices, database.shape)
     by_rows = NamedSharding(mesh, PartitionSpec("database"))
 
     def rows_of(index):
