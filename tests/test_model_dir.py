@@ -61,3 +61,13 @@ def test_a_damaged_config_is_refused_naming_the_file(tmp_path, text, problem):
     with pytest.raises(ModelDirError, match=problem) as error:
         config_from_json(path)
     assert str(path) in str(error.value)
+
+
+def test_an_edited_config_whose_sizes_cannot_be_is_refused_naming_the_file(tmp_path, fixtures_dir):
+    target = tmp_path / "edited"
+    shutil.copytree(fixtures_dir / "model_dir_v0" / "unipr3d_tiny", target)
+    values = json.loads((target / CONFIG_FILE).read_text())
+    values["backbone"]["embed_dim"] = 50  # not divisible by the 3 heads
+    (target / CONFIG_FILE).write_text(json.dumps(values))
+    with pytest.raises(ModelDirError, match=rf"^{target / CONFIG_FILE}: BackboneConfig.embed_dim=50 is not divisible"):
+        load_unipr3d(target)

@@ -50,8 +50,8 @@ def config_from_json(path: Path) -> ModelConfig:
                             f"{FORMAT_VERSION} (a newer version wrote it: upgrade unipr3d_jax)")
     try:
         return model_config_from_dict(values, str(path))
-    except (TypeError, ValueError) as error:
-        raise ModelDirError(str(error)) from error
+    except (TypeError, ValueError) as error:  # the config classes' own checks do not know the file
+        raise ModelDirError(str(error) if str(path) in str(error) else f"{path}: {error}") from error
 
 
 def this_process_checkpointer():
