@@ -78,6 +78,7 @@ def _ordered_leaves(variables) -> dict[str, np.ndarray]:
 
 
 def export_stablehlo(model, variables, out: Path, input_shape: tuple[int, ...]) -> None:
+    from safetensors import SafetensorError
     from safetensors.numpy import save_file
 
     treedef = jax.tree.structure(variables)
@@ -89,7 +90,10 @@ def export_stablehlo(model, variables, out: Path, input_shape: tuple[int, ...]) 
     leaves = [jax.ShapeDtypeStruct(w.shape, w.dtype) for w in weights.values()]
     exported = jax.export.export(jax.jit(program))(leaves, jax.ShapeDtypeStruct(input_shape, jnp.float32))
     out.mkdir(parents=True, exist_ok=True)
-    save_file(weights, str(out / WEIGHTS_FILE))
+    try:
+        save_file(weights, str(out / WEIGHTS_FILE))
+    except SafetensorError as error:  # safetensors' word for a failed write (a full disk)
+        raise OSError(str(error)) from error
     (out / PROGRAM_FILE).write_bytes(exported.serialize())
 
 
@@ -152,14 +156,17 @@ def export(checkpoint, out, fmt: str, frames: int, size_hw, batch_size: int = 1,
     model, variables = load_unipr3d(checkpoint, compute_dtype="float32")
     shape = (batch_size, frames, *size_hw, 3)
     images = np.random.default_rng(seed).uniform(size=shape).astype(np.float32)
-    with jax.default_matmul_precision("highest"), _staged(out) as staged:
-        if fmt == "onnx":
-            export_onnx(model, variables, staged, shape)
-            got = run_onnx(staged, images)
-        else:
-            export_stablehlo(model, variables, staged, shape)
-            got = run_stablehlo(staged, images)
-        expected = np.asarray(jax.jit(descriptor_function(model, variables))(images))
+    try:
+        with jax.default_matmul_precision("highest"), _staged(out) as staged:
+            if fmt == "onnx":
+                export_onnx(model, variables, staged, shape)
+                got = run_onnx(staged, images)
+            else:
+                export_stablehlo(model, variables, staged, shape)
+                got = run_stablehlo(staged, images)
+            expected = np.asarray(jax.jit(descriptor_function(model, variables))(images))
+    except OSError as error:
+        raise OSError(f"{out}: not written ({first_line(error)}); nothing of it was left behind") from error
     return {"format": fmt, "input_shape": list(shape), "descriptor_dim": int(expected.shape[1]),
             "max_abs_difference": float(np.abs(got - expected).max())}
 

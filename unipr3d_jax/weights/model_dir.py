@@ -10,7 +10,9 @@ existed (with `conversion_report.json` instead of `provenance.json`) are version
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import shutil
 from pathlib import Path
@@ -80,17 +82,32 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     try:
-        checkpointer = this_process_checkpointer()
-        checkpointer.save(staging / VARIABLES_DIR, variables)
-        checkpointer.wait_until_finished()
+        with _failures_raised_not_logged():
+            checkpointer = this_process_checkpointer()
+            checkpointer.save(staging / VARIABLES_DIR, variables)
+            checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
         (staging / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
         if dst.exists():
             dst.rmdir()
         os.replace(staging, dst)
+    except (OSError, ValueError) as error:  # Orbax reports a full or read-only disk as ValueError("RESOURCE_...")
+        raise OSError(f"{dst}: not written ({first_line(error)}); nothing of it was left behind") from error
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return dst
+
+
+@contextlib.contextmanager
+def _failures_raised_not_logged():
+    """Orbax logs a failed write's traceback from each of its threads, then raises it: the caller reports it once."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def is_model_dir(path: Path) -> bool:
