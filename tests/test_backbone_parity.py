@@ -35,6 +35,11 @@ def _images(golden, case):
     return np.transpose(golden[f"{case}.images"], (0, 1, 3, 4, 2))  # (B, S, 3, H, W) -> (B, S, H, W, 3)
 
 
+# Bicubic sums of values up to 2.2 (one float32 step there: 2.4e-7) against PyTorch's; how XLA orders them depends
+# on the CPU: 2.4e-6 with --xla_cpu_max_isa=AVX, under 1e-6 natively.
+POS_EMBED_BOUND = 5e-6
+
+
 def _max_err(actual, expected):
     actual, expected = np.asarray(actual), np.asarray(expected)
     assert actual.shape == expected.shape, (actual.shape, expected.shape)
@@ -70,7 +75,7 @@ def test_pos_embed_interpolation(backbone, golden, case):
     pos_embed = backbone[1]["params"]["patch_embed"]["pos_embed"]
     _, _, _, height, width = golden[f"{case}.images"].shape
     ours = interpolate_pos_embed(pos_embed, (height // 14, width // 14), (height, width))
-    assert _max_err(ours, golden[f"{case}.pos_embed_interp"]) <= 1e-6
+    assert _max_err(ours, golden[f"{case}.pos_embed_interp"]) <= POS_EMBED_BOUND
 
 
 @pytest.mark.parametrize("grid", ["26x37", "40x45", "37x37", "5x7"])
@@ -78,7 +83,7 @@ def test_pos_embed_other_grids(backbone, golden, grid):
     pos_embed = backbone[1]["params"]["patch_embed"]["pos_embed"]
     gh, gw = map(int, grid.split("x"))
     ours = interpolate_pos_embed(pos_embed, (gh, gw), (gh * 14, gw * 14))
-    assert _max_err(ours, golden[f"pos_interp.{grid}"]) <= 1e-6
+    assert _max_err(ours, golden[f"pos_interp.{grid}"]) <= POS_EMBED_BOUND
 
 
 @pytest.mark.parametrize("case", CASES)

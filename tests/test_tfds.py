@@ -130,6 +130,7 @@ def test_without_tensorflow_datasets_the_command_names_the_extra(tmp_path):
 
     assert tuple(BUILDERS) == DATASETS
     (tmp_path / "msls").mkdir()
+    (tmp_path / "msls" / "train_val").mkdir()  # not empty: the folder check comes before the import
     script = ("import runpy, sys; sys.modules['tensorflow_datasets'] = None; sys.argv[0] = 'build_tfds'; "
               "runpy.run_module('unipr3d_jax.data.build_tfds', run_name='__main__')")
     finished = subprocess.run([sys.executable, "-c", script, "msls", "--manual-dir", str(tmp_path / "msls"),
