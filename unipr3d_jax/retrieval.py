@@ -150,9 +150,11 @@ def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence
     best_d = jax.device_put(np.full((num_blocks, width, k), np.inf, np.float32), by_query)
     best_i = jax.device_put(np.full((num_blocks, width, k), -1, np.int32), by_query)
     replicated = NamedSharding(mesh, PartitionSpec())
+    placed = device_rows_dtype(database.dtype, devices)
     for start, rows in _chunks(database, chunk_size):
         previous = best_d
-        best_d, best_i = _merge_chunk(q, jax.device_put(rows, replicated), start, best_d, best_i, k)
+        best_d, best_i = _merge_chunk(q, jax.device_put(rows.astype(placed, copy=False), replicated), start, best_d,
+                                      best_i, k)
         previous.block_until_ready()  # at most two chunks in flight: asynchronous dispatch would queue them all
     distances = np.asarray(best_d).reshape(-1, k)[:len(queries)]
     return distances, np.asarray(best_i).reshape(-1, k)[:len(queries)].astype(np.int64)
@@ -172,6 +174,15 @@ def _faiss_search(queries, database, k: int, chunk_size: int):
         order = np.lexsort((all_i, all_d), axis=1)[:, :k]
         best_d, best_i = np.take_along_axis(all_d, order, 1), np.take_along_axis(all_i, order, 1)
     return best_d, best_i
+
+
+def device_rows_dtype(dtype, devices) -> np.dtype:
+    """The dtype database rows are placed on `devices` in: as stored, except float16 on CPU devices, widened on the
+    host. XLA's CPU code converts float16 with F16C instructions, which older x86 CPUs lack (the program then fails
+    to link), and a CPU device's memory is the host's anyway."""
+    if np.dtype(dtype) == np.float16 and any(d.platform == "cpu" for d in devices):
+        return np.dtype(np.float32)
+    return np.dtype(dtype)
 
 
 def free_device_bytes(device) -> int:
@@ -200,20 +211,22 @@ def resident_search(queries, database, k: int, devices: Sequence | None = None, 
 
     Each device takes the top k of its shard (ties to the lower position), the lists are gathered in device order
     and merged by one more top k, which keeps the earlier device among equal distances: ties go to the lower index.
-    A float16 database stays float16 on the devices; each shard is widened to float32 as it is searched.
+    A float16 database stays float16 on accelerators (`device_rows_dtype`); each shard is widened to float32 as it
+    is searched.
     """
     queries = _checked_queries(queries, database, k)
     num_database, dim = database.shape
     devices = list(devices) if devices is not None else jax.local_devices()
     mesh = Mesh(np.asarray(devices), ("database",))
     shard_rows = max(-(-num_database // len(devices)), k)
-    check_resident_fit(shard_rows * dim * np.dtype(database.dtype).itemsize, devices, database.shape)
+    placed = device_rows_dtype(database.dtype, devices)
+    check_resident_fit(shard_rows * dim * placed.itemsize, devices, database.shape)
     by_rows = NamedSharding(mesh, PartitionSpec("database"))
 
     def rows_of(index):
         start, stop = index[0].indices(shard_rows * len(devices))[:2]
-        rows = np.asarray(database[min(start, num_database):min(stop, num_database)])
-        return np.concatenate([rows, np.zeros((stop - start - len(rows), dim), rows.dtype)])
+        rows = np.asarray(database[min(start, num_database):min(stop, num_database)], placed)
+        return np.concatenate([rows, np.zeros((stop - start - len(rows), dim), placed)])
 
     shards = jax.make_array_from_callback((shard_rows * len(devices), dim), by_rows, rows_of)
     ranked = _resident_top_k(mesh, shard_rows, num_database, k)
