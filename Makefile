@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-fast bench tables clean
+.PHONY: demo test test-fast test-other-cpu bench tables clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,12 +14,23 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(PY) -m unipr3d_jax.demo --workdir runs/demo
 
+# The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(MAKE) --no-print-directory test-other-cpu
 
-# Everything but the tests marked slow: the edit-test loop (under 4 minutes on 2 cores).
+# Everything but the tests marked slow: the edit-test loop (docs/development.md gives its time on each machine).
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+
+# The fixtures, the parity, the model directory, the export and the equivalences with XLA's code for another
+# instruction set (AVX by default; OTHER_ISA=SSE4_2 for the oldest): results must not depend on the processor.
+OTHER_ISA ?= AVX
+NUMERICAL_TESTS := tests/test_backbone_parity.py tests/test_unipr3d_parity.py tests/test_heads.py \
+	tests/test_optimal_transport.py tests/test_losses.py tests/test_attention.py tests/test_model_dir.py \
+	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py
+test-other-cpu: $(VENV)/.installed
+	XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" $(NUMERICAL_TESTS)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --preset tiny --image-size 70x98 --frames 3 --batch-size 2 --repeats 10

@@ -75,6 +75,7 @@ def test_float16_memory_mapped_database_keeps_the_neighbours(tmp_path):
     from_float16 = search(queries, stored, k=5, chunk_size=50)
     assert_same_neighbours(from_float16, search(queries, database, k=5, chunk_size=50), rtol=1e-3)  # float16's error
     assert (from_float16[1][:, 0] == np.arange(0, 300, 7)).all()
+    assert_same_neighbours(search(queries, stored, k=5, chunk_size=50, backend="jax"), from_float16)  # any CPU too
     _, from_slice = search(queries[3:], stored[21:], k=2, chunk_size=50)  # a slice of the mapping
     assert (from_slice[:, 0] == np.arange(21, 300, 7) - 21).all()
 
