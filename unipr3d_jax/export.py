@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unipr3d_jax.cli import add_batch_size, add_image_size, first_line, positive_int
+from unipr3d_jax.weights.hub import HUB_PREFIX
 
 FORMATS = ("onnx", "stablehlo")
 ONNX_INLINE_LIMIT = 2**31 - 2**26  # protobuf's 2 GB limit, less room for the graph itself
@@ -112,10 +113,11 @@ def _outputs(out: Path, fmt: str) -> list[Path]:
 def check_output(out, checkpoint, fmt: str, overwrite: bool = False) -> Path:
     """`out` as an absolute path, after refusing an existing output (unless `overwrite`) and the checkpoint itself."""
     out = Path(out).absolute()
-    if not str(checkpoint).startswith("hf://"):
-        source = Path(checkpoint).absolute().resolve()
+    if not str(checkpoint).startswith(HUB_PREFIX):
+        source = Path(checkpoint).resolve()
         for path in _outputs(out, fmt):
-            if path.resolve() == source or source in path.resolve().parents or path.resolve() in source.parents:
+            resolved = path.resolve()
+            if resolved == source or source in resolved.parents or resolved in source.parents:
                 raise ValueError(f"{path}: is, or holds, the checkpoint being exported; choose another output")
     existing = [str(p) for p in _outputs(out, fmt) if p.exists() or p.is_symlink()]
     if existing and not overwrite:
