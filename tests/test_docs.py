@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from safetensors.numpy import load_file
 
@@ -21,6 +22,7 @@ def _blocks(language: str, section: str) -> list[str]:
     return re.findall(rf"```{language}\n(.*?)```", body, re.DOTALL)
 
 
+@pytest.mark.slow
 def test_the_readme_describes_images_as_written(tmp_path, fixtures_dir, monkeypatch):
     # The released multi-frame checkpoint is a Lightning .ckpt; the tiny reference model stands in for it.
     state = {f"model.{k}": torch.from_numpy(v) for k, v in load_file(fixtures_dir / "unipr3d_tiny.safetensors").items()}

@@ -92,6 +92,7 @@ def test_an_existing_output_is_kept_unless_overwrite_and_the_checkpoint_never(ti
     assert (tiny_model / "config.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_failed_export_leaves_nothing_and_an_overwrite_replaces_whole(tiny_model, tmp_path, capsys, monkeypatch):
     from unipr3d_jax import export as export_module
 

@@ -131,6 +131,7 @@ def test_loaded_batches_give_each_process_its_rows():
     np.testing.assert_array_equal(second_half[1]["images"][:, 0], np.stack([frames.frames["f04"]] * 2))  # padding
 
 
+@pytest.mark.slow
 def test_msls_sequences_encode_each_frame_once_with_the_plain_path_recall(model_and_variables, tmp_path):
     model, variables = model_and_variables
     write_msls(tmp_path / "msls", cities=("cph", "sf"), frames=12, spacing=6.0, sequence_length=12, size_hw=(H, W))

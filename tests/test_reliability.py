@@ -97,6 +97,7 @@ def test_bfloat16_safetensors_convert_like_bfloat16_pt_files(tmp_path, fixtures_
     assert convert_main([str(tmp_path / "bf16.safetensors"), str(tmp_path / "out")]) == 0
 
 
+@pytest.mark.slow
 def test_a_second_run_on_a_workdir_is_refused_and_a_dead_holder_frees_it(tmp_path):
     first = WorkdirLock(tmp_path)
     first.acquire()
@@ -293,6 +294,7 @@ def test_bad_positions_are_refused_naming_the_row(tmp_path):
     assert read_positions(tmp_path / "walk.csv") == {"a.jpg": (0.0, 0.0), "b.jpg": (3.0, 4.0)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("address, timeout, problem", [
     ("localhost:notaport", 120, "expected host:port with a port in 1-65535, got 'localhost:notaport'"),
     (None, 3, "process 1 of 2 did not join localhost:"),  # nobody listens: process 0 never came up

@@ -35,6 +35,7 @@ def _images(batch, frames, seed=0):
     return jax.random.uniform(jax.random.key(seed), (batch, frames, H, W, 3))
 
 
+@pytest.mark.slow
 def test_padding_invariance_for_mixed_lengths(describe):
     lengths = [1, 3, 5]
     sequences = [_images(1, n, seed=n) for n in lengths]
@@ -124,6 +125,7 @@ def test_heads_stay_finite_for_extreme_tokens(scale):
     assert np.isfinite(out) and np.isfinite(grad).all()
 
 
+@pytest.mark.slow
 def test_assignment_maps_follow_the_dustbin_and_the_frame_mask(model_and_variables):
     from unipr3d_jax.inspection import patch_assignment_maps
 
