@@ -1,5 +1,7 @@
 """Grain pipelines: process shards, GSV-Cities place batches, MSLS training tuples, exact resumption."""
 
+import threading
+
 import grain
 import numpy as np
 import pytest
@@ -8,7 +10,7 @@ from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
 from unipr3d_jax.data import DatasetError
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.data.msls import msls_training_set
-from unipr3d_jax.data.pipelines import (gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
+from unipr3d_jax.data.pipelines import (InputStalled, gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
                                         to_iterator)
 
 SIZE = (28, 42)
@@ -77,6 +79,31 @@ def test_resumed_iterator_sees_the_same_batches(image_root, gsv, workers):
     for a, b in zip(_take(resumed, 4), expected):
         np.testing.assert_array_equal(a["images"], b["images"])
         np.testing.assert_array_equal(a["labels"], b["labels"])
+
+
+_RELEASE = threading.Event()  # set by the test; in a worker process it stays unset and the read never returns
+
+
+def _stuck_at_three(i):
+    if i == 3:
+        _RELEASE.wait()
+    return {"i": np.int64(i)}
+
+
+@pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_read_that_never_returns_is_an_error_naming_the_setting_and_the_workers(workers):
+    iterator = to_iterator(grain.MapDataset.range(60).map(_stuck_at_three), workers=workers, stall_timeout=60,
+                           setting="data.stall_timeout")
+    assert [int(next(iterator)["i"]) for _ in range(3)] == [0, 1, 2]  # the workers' start-up takes seconds here
+    iterator.timeout = 2
+    state = "2 of its 2 worker processes alive" if workers else "read in this process by grain's threads"
+    try:
+        with pytest.raises(InputStalled, match=rf"no batch came from the input pipeline in 2 s "
+                                               rf"\(config.data.stall_timeout\); it is {state}"):
+            next(iterator)
+    finally:
+        _RELEASE.set()
+    assert iterator.get_state() is not None  # still the grain iterator underneath
 
 
 @pytest.fixture(scope="module")

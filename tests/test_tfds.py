@@ -13,7 +13,7 @@ from unipr3d_jax.data.build_tfds import build
 from unipr3d_jax.data.build_tfds import main as build_main
 from unipr3d_jax.data.gsv_cities import gsv_places
 from unipr3d_jax.data.image_records import RecordImages
-from unipr3d_jax.data.pipelines import gsv_batches
+from unipr3d_jax.data.pipelines import gsv_batches, to_iterator
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
 from unipr3d_jax.training.data import TrainingData
@@ -69,6 +69,25 @@ def test_records_give_the_folder_batches(gsv):
         for a, b in batches:
             np.testing.assert_array_equal(a["images"], b["images"])
             np.testing.assert_array_equal(a["labels"], b["labels"])
+
+
+@pytest.mark.slow
+def test_two_worker_iterator_over_records_resumes_exactly(gsv):
+    """Each spawned worker opens the build on its first read, from all its prefetch threads at once (once a
+    deadlock in tensorflow_datasets' lazy imports: the workers hung)."""
+    folder, build, _ = gsv
+    records = RecordImages(build)
+    places = {p: v for p, v in gsv_places(folder, CITIES).items() if not any("London" in x for x in v)}
+    batches = gsv_batches(places, records, SIZE, 1, seed=5).repeat(3)  # the workers never run dry
+    iterator = to_iterator(batches, workers=2, stall_timeout=120)
+    [next(iterator) for _ in range(3)]
+    state = iterator.get_state()
+    expected = [next(iterator) for _ in range(4)]
+    resumed = to_iterator(batches, workers=2, stall_timeout=120)
+    resumed.set_state(state)
+    for a, b in zip([next(resumed) for _ in range(4)], expected):
+        np.testing.assert_array_equal(a["images"], b["images"])
+        np.testing.assert_array_equal(a["labels"], b["labels"])
 
 
 def _msls_sources(tmp_path):

@@ -2,6 +2,7 @@
 SIGKILL, the loss falling, stages, cached mining, validation, export, and configs that fail before compiling."""
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -87,8 +88,11 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
     (partial / "state").mkdir(parents=True)
     (partial / "state" / "garbage").write_bytes(b"\x00" * 16)
     assert TrainCheckpoints(checkpoints, 4, 3).latest_step() == 4
+    # A run moves with its workdir: it resumes from a copy elsewhere, the original gone.
+    (tmp_path / "moved").mkdir()
+    shutil.move(tmp_path / "resumed", tmp_path / "moved" / "resumed")
 
-    resumed = subprocess.run(_command(world, tmp_path / "resumed", 8), capture_output=True, text=True,
+    resumed = subprocess.run(_command(world, tmp_path / "moved" / "resumed", 8), capture_output=True, text=True,
                              env=FAST_COMPILE)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
@@ -96,10 +100,10 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
     assert straight.returncode == 0, output
 
     expected = read_metrics(tmp_path / "straight")
-    got = read_metrics(tmp_path / "resumed")
+    got = read_metrics(tmp_path / "moved" / "resumed")
     assert [r["step"] for r in got] == list(range(1, 9))
     assert [r["loss"] for r in got] == [r["loss"] for r in expected]
-    a, b = _variables(tmp_path / "straight"), _variables(tmp_path / "resumed")
+    a, b = _variables(tmp_path / "straight"), _variables(tmp_path / "moved" / "resumed")
     assert a.keys() == b.keys()
     for path in a:
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
@@ -139,6 +143,40 @@ def test_sigterm_saves_and_stops(world, tmp_path):
     last = read_metrics(tmp_path)[-1]["step"]
     assert steps[-1] == last and 4 <= last < 200  # saved exactly where it stopped
     assert not (tmp_path / "model").exists()  # not exported: the run is not finished
+
+
+def _decoding_workers(pid: int) -> list[int]:
+    """The grain worker processes a process has spawned, from any of its threads (not multiprocessing's resource
+    tracker)."""
+    children = [c for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
+    return sorted(int(c) for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())
+
+
+@pytest.mark.slow
+def test_stopped_decoding_workers_end_the_run_with_one_error_line(world, tmp_path):
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:
+        run = subprocess.Popen(_command(world, tmp_path / "run", 200) + ["--config.data.workers=2",
+                                                                          "--config.data.stall_timeout=30"],
+                               env=FAST_COMPILE, stdout=subprocess.DEVNULL, stderr=stderr)
+    workers = []
+    try:
+        _wait_for_checkpoint(run, tmp_path / "run" / "checkpoints", 4)  # batches flow: the workers are up
+        workers = _decoding_workers(run.pid)
+        assert len(workers) == 2, log.read_text()[-2000:]
+        for worker in workers:
+            os.kill(worker, signal.SIGSTOP)  # a worker that never answers again, as a deadlocked one
+        run.wait(timeout=300)
+    finally:
+        run.kill()
+    stderr = log.read_text()
+    assert run.returncode == 2, stderr[-2000:]
+    assert not any(Path(f"/proc/{worker}").exists() and b"State:\tZ" not in Path(f"/proc/{worker}/status").read_bytes()
+                   for worker in workers), "the stopped workers outlived the run"
+    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
+    assert "Traceback" not in stderr and len(errors) == 1 and errors[0].startswith(
+        "error: no batch came from the input pipeline in 30 s (config.data.stall_timeout); it is 2 of its 2 worker "
+        f"processes alive (pids {', '.join(map(str, workers))})"), stderr[-2000:]
 
 
 @pytest.mark.slow
@@ -194,6 +232,7 @@ def test_single_frame_recipe_trains_only_the_last_blocks_and_heads(world, tmp_pa
     config.mesh.devices = 1
     config.max_steps = 3
     config.validation.dataset = ""
+    config.data.workers = 2
     run = Run(config)
     start = jax.device_get(initial_model(config, jax.random.PRNGKey(config.seed + 1))[1])
     result = run.run()
@@ -259,6 +298,7 @@ def test_hub_ids_pass_the_weights_check_as_the_loaders_take_them(tmp_path):
         check_config(config, device_count=8)
 
 
+@pytest.mark.slow
 def test_a_run_starts_from_converted_weights_of_its_sizes_only(fixtures_dir):
     from unipr3d_jax.training.settings import ConfigError
 

@@ -23,6 +23,20 @@ def image_size(text: str) -> tuple[int, int]:
     return height, width
 
 
+def exit_at_once(message: str) -> None:
+    """Prints `error: message` and ends the process now with status 2, its worker processes killed first: for a
+    process with a stuck thread (one that JAX's start-up or a stalled input pipeline holds), which a normal exit
+    would wait for."""
+    import multiprocessing
+    import os
+    import sys
+
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    for child in multiprocessing.active_children():
+        child.kill()
+    os._exit(2)
+
+
 def first_line(error: BaseException) -> str:
     """An exception's message cut to its first line, for one-line reports of errors from deep inside libraries."""
     return (str(error).strip().splitlines() or [type(error).__name__])[0][:300]

@@ -8,13 +8,13 @@ global batch that its own devices hold.
 
 from __future__ import annotations
 
-import os
-import sys
 import threading
 
 import jax
 import numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+from unipr3d_jax.cli import exit_at_once
 
 DATA, MODEL = "data", "model"
 # A config's `distributed` section (train.py and eval.py): see `initialize_distributed`.
@@ -125,8 +125,7 @@ def check_coordinator_address(address: str) -> None:
 
 def _not_joined(settings, timeout: int) -> None:
     where = settings.coordinator_address or "the coordinator found automatically"
-    print(f"error: config.distributed: process {settings.process_id} of {settings.num_processes} did not join "
-          f"{where} within {timeout} s (config.distributed.initialization_timeout); check that every process runs "
-          "with the same coordinator_address and num_processes, that process 0 is up, and that its port is "
-          "reachable from here", file=sys.stderr, flush=True)
-    os._exit(2)
+    exit_at_once(f"config.distributed: process {settings.process_id} of {settings.num_processes} did not join "
+                 f"{where} within {timeout} s (config.distributed.initialization_timeout); check that every process "
+                 "runs with the same coordinator_address and num_processes, that process 0 is up, and that its port "
+                 "is reachable from here")

@@ -14,7 +14,8 @@ import sys
 from absl import app
 from ml_collections import config_flags
 
-from unipr3d_jax.cli import run_config_command
+from unipr3d_jax.cli import exit_at_once, run_config_command
+from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.training.loop import INTERRUPTED, train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None,
@@ -28,6 +29,8 @@ def main(argv) -> int:
         raise app.UsageError("--config is required, e.g. --config configs/seq5.py or --config seq5")
     try:
         result = train(_CONFIG.value)
+    except InputStalled as error:  # a stuck reader thread would keep the process from exiting
+        exit_at_once(str(error))
     except (ValueError, OSError) as error:  # settings (ConfigError), data, weights, a disk that refuses a checkpoint
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -4,6 +4,7 @@ the pipelines read files: record i of the build's one split holds the i-th line 
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,10 @@ from unipr3d_jax.data.records import DatasetError
 TABLES = "tables"
 PATHS_FILE = "paths.txt"
 SPLIT = "train"
+# tensorflow_datasets resolves its lazy imports on first use, and two threads doing that at once deadlock (an import
+# lock against functools.cached_property's one lock for all instances): grain's prefetch threads all start reading at
+# once, so each process opens its build and reads its first record alone, under this lock.
+_FIRST_USE = threading.Lock()
 
 
 def import_tfds():
@@ -50,33 +55,47 @@ class RecordImages:
         return self._index
 
     def _open(self):
-        """The records, opened on the first image read (checking for a training set needs only the paths)."""
+        """The records of the build; tensorflow_datasets' first use runs in one thread at a time."""
+        tfds = import_tfds()
+        builder = tfds.builder_from_directory(str(self.directory))
+        source = builder.as_data_source(SPLIT, decoders={"image": tfds.decode.SkipDecoding()})
+        if len(source) != len(self._paths()):
+            raise DatasetError(f"{self.directory}: {len(source)} records but {len(self._paths())} paths listed")
+        split = builder.info.splits[SPLIT]
+        self._shards = (np.cumsum(split.shard_lengths), list(split.filenames))
+        return source
+
+    def _record(self, index: int, path: str) -> dict:
+        """Record `index`; each process opens the build and reads its first record alone, under `_FIRST_USE`
+        (both resolve lazy imports), and every later read runs in parallel."""
         if self._source is None:
-            tfds = import_tfds()
-            builder = tfds.builder_from_directory(str(self.directory))
-            self._source = builder.as_data_source(SPLIT, decoders={"image": tfds.decode.SkipDecoding()})
-            split = builder.info.splits[SPLIT]
-            self._shards = (np.cumsum(split.shard_lengths), list(split.filenames))
-            if len(self._source) != len(self._paths()):
-                raise DatasetError(f"{self.directory}: {len(self._source)} records but {len(self._paths())} paths "
-                                   "listed")
-        return self._source
+            with _FIRST_USE:
+                if self._source is None:
+                    source = self._open()
+                    try:
+                        return self._read(source, index, path)
+                    finally:
+                        self._source = source
+        return self._read(self._source, index, path)
 
-    def has(self, path: str) -> bool:
-        return path in self._paths()
-
-    def image_bytes(self, path: str) -> bytes:
-        source, index = self._open(), self._paths().get(path)
-        if index is None:
-            raise DatasetError(f"{self.directory}: no record of {path}")
+    def _read(self, source, index: int, path: str) -> dict:
         try:
-            record = source[index]
+            return source[index]
         except (RuntimeError, ValueError, OSError) as error:  # Riegeli's word for a damaged shard: RuntimeError
             ends, names = self._shards
             shard = self.directory / names[int(np.searchsorted(ends, index, side="right"))]
             raise DatasetError(f"{shard}: record {index} ({path}) of the TFDS build {self.directory} cannot be read "
                                f"({first_line(error)}); the shard is damaged: rebuild it (python -m unipr3d_jax.data.build_tfds)"
                                ) from error
+
+    def has(self, path: str) -> bool:
+        return path in self._paths()
+
+    def image_bytes(self, path: str) -> bytes:
+        index = self._paths().get(path)
+        if index is None:
+            raise DatasetError(f"{self.directory}: no record of {path}")
+        record = self._record(index, path)
         if record["path"].decode() != path:
             raise DatasetError(f"{self.directory}: record {index} holds {record['path'].decode()}, not {path}; the "
                                "build is damaged")

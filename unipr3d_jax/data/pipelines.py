@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import multiprocessing
+import queue
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -169,10 +172,64 @@ def mine_hard_negatives(train: SequenceTrainingSet, query_descriptors: np.ndarra
     return mined
 
 
-def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0, prefetch: int = 2):
-    """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0."""
+class InputStalled(RuntimeError):
+    """No batch came from the input pipeline for longer than its stall timeout."""
+
+
+def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0, prefetch: int = 2,
+                stall_timeout: float = 0, setting: str = "stall_timeout"):
+    """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0. With
+    `stall_timeout` > 0 seconds, waiting longer than that for one batch raises `InputStalled` naming `setting` and
+    the workers' state, instead of waiting for ever."""
     iterable = dataset.to_iter_dataset() if isinstance(dataset, grain.MapDataset) else dataset
     if workers > 0:
         iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
                                                                      per_worker_buffer_size=prefetch))
-    return iter(iterable)
+    iterator = iter(iterable)
+    return _Watched(iterator, stall_timeout, workers, setting) if stall_timeout > 0 else iterator
+
+
+class _Watched:
+    """A grain iterator whose every next() is awaited for at most `timeout` seconds (on a daemon thread, so a
+    stuck read cannot keep the process from exiting)."""
+
+    def __init__(self, iterator, timeout: float, workers: int, setting: str):
+        self.iterator, self.timeout, self.workers, self.setting = iterator, timeout, workers, setting
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        outcome: queue.SimpleQueue = queue.SimpleQueue()
+
+        def fetch():
+            try:
+                outcome.put((True, next(self.iterator)))
+            except BaseException as error:  # noqa: BLE001 - StopIteration and every failure go back to the caller
+                outcome.put((False, error))
+
+        threading.Thread(target=fetch, name="input-pipeline-next", daemon=True).start()
+        try:
+            ok, value = outcome.get(timeout=self.timeout)
+        except queue.Empty:
+            raise InputStalled(self._stalled_message()) from None
+        if not ok:
+            raise value
+        return value
+
+    def _stalled_message(self) -> str:
+        if self.workers == 0:
+            state = "read in this process by grain's threads (no worker processes)"
+        else:
+            alive = sorted(child.pid for child in multiprocessing.active_children())
+            state = (f"{len(alive)} of its {self.workers} worker processes alive"
+                     + (f" (pids {', '.join(map(str, alive))})" if alive else ""))
+        return (f"no batch came from the input pipeline in {self.timeout:g} s (config.{self.setting}); it is "
+                f"{state}; a worker is stuck or too slow: raise config.{self.setting} (0: wait for ever) if its "
+                "batches are just slow")
+
+    def get_state(self):
+        return self.iterator.get_state()
+
+    def set_state(self, state) -> None:
+        self.iterator.set_state(state)

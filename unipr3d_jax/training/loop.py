@@ -8,6 +8,7 @@ is exported to `model/`, loadable with `load_unipr3d` and `eval.py`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import shutil
@@ -297,8 +298,12 @@ class Run:
 def train(config) -> dict:
     run = Run(config)
     try:
-        return run.run()
-    finally:
-        run.close()
+        result = run.run()
+    except BaseException:
+        with contextlib.suppress(OSError):  # a full disk fails the logs' last flush too: report the first failure
+            run.close()
+        raise
+    run.close()
+    return result
 
 

@@ -10,10 +10,11 @@ from unipr3d_jax.training.settings import ConfigError
 
 LOCK_FILE = "train.lock"
 # Settings a resumed run may change: how it logs, checkpoints and validates, where it stops, how it reads data and
-# joins hosts. Everything else (model, data, loss, optimiser, batch, seed, stages, mesh) would make the checkpoint
-# mean something other than the workdir says.
-SAFE_TO_CHANGE = ("max_steps", "max_bad_steps", "log_every_steps", "checkpoint.", "validation.every_steps",
-                  "validation.batch_size", "mining.batch_size", "data.workers", "distributed.", "resume_with_changes",
+# joins hosts, and where the workdir is (a run moves with its folder: everything in it is found relative to it).
+# Everything else (model, data, loss, optimiser, batch, seed, stages, mesh) would make the checkpoint mean something
+# other than the workdir says.
+SAFE_TO_CHANGE = ("workdir", "max_steps", "max_bad_steps", "log_every_steps", "checkpoint.", "validation.every_steps",
+                  "validation.batch_size", "mining.batch_size", "data.workers", "data.stall_timeout", "distributed.", "resume_with_changes",
                   "data.source", "data.tfds_dir")  # the same images, from the folder or from its TFDS build
 
 
