@@ -20,10 +20,15 @@ def get_config(datasets: str = "msls_val"):
     config.queries_folder = ""
     config.positive_radius = 25.0
     config.workdir = "runs/eval"
+    # Each pass's descriptors are stored in the workdir as they come, with a record of the finished batches: run
+    # the same command again and a killed evaluation continues where it stopped (other settings are refused,
+    # naming them). False describes everything again.
+    config.resume = True
     config.descriptors = ""  # an .npz with `database` and `queries`: score them without a model or images
     config.image_size = (392, 518)
     config.batch_size = 8
     config.workers = 0  # decoding processes; 0 uses grain's read-ahead threads only
+    config.stall_timeout = 600  # seconds without a batch of images before the run stops naming why (0: wait)
     config.sequence_length = 5
     config.sequence_lengths = ()  # e.g. (3, 5, 10, 15): the paper's sweep over test-time sequence lengths
     config.ks = (1, 5, 10)

@@ -1,8 +1,12 @@
-"""Place search over users' own images: build, append, query, refusal of another model's index."""
+"""Place search over users' own images: build, append, query, refusal of another model's index, a killed build
+resumed."""
 
+import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -177,3 +181,57 @@ def test_positions_come_from_at_format_names_when_no_csv_is_given(tmp_path):
     assert positions_of([*frames, tmp_path / "plain.jpg"], None) == {}  # not every name carries a position
     (tmp_path / "p.csv").write_text(f"name,x,y\n{names[0]},1,2\n")
     assert positions_of(frames, str(tmp_path / "p.csv")) == {names[0]: (1.0, 2.0)}  # the CSV wins
+
+
+def _pending_done(index: Path) -> int:
+    try:
+        return json.loads((index / "pending.npy.progress.json").read_text())["done"]
+    except (OSError, ValueError):  # not written yet
+        return 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("source, length", [("folder", 1), ("video", 3)])
+def test_a_killed_build_resumes_to_the_index_of_a_build_never_stopped(setup, tmp_path, source, length):
+    import cv2
+
+    street = Street.random(300, 2)
+    frames = [render(street, 2.0 * i, CONDITIONS["day"], (70, 112))[..., ::-1] for i in range(24)]
+    if source == "folder":
+        images = tmp_path / "walk"
+        images.mkdir()
+        for i, frame in enumerate(frames):
+            cv2.imwrite(str(images / f"walk_{i:03d}.jpg"), frame)
+    else:
+        images = tmp_path / "walk.avi"
+        video = cv2.VideoWriter(str(images), cv2.VideoWriter_fourcc(*"MJPG"), 10, (112, 70))
+        for frame in frames:
+            video.write(frame)
+            video.write(frame)  # every second frame is kept (--video-stride 2)
+        video.release()
+
+    def command(index):
+        return [sys.executable, "-m", "unipr3d_jax.place_index", "build", "--images", str(images), "--index",
+                str(index), "--checkpoint", str(setup / "model"), "--image-size", SIZE, "--batch-size", "1",
+                "--video-stride", "2", "--sequence-length", str(length)]
+
+    one_device = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # batches of 1: a batch per item
+    straight = subprocess.run(command(tmp_path / "straight"), env=one_device, capture_output=True, text=True)
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    killed = tmp_path / "killed"
+    build = subprocess.Popen(command(killed), env=one_device, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while _pending_done(killed) < 4 and build.poll() is None:
+        time.sleep(0.005)
+    build.kill()
+    assert build.wait() == -signal.SIGKILL, "the build finished before it could be killed"
+    kept = _pending_done(killed)
+    items = 24 - length + 1
+    assert 4 <= kept < items and not (killed / "index.json").exists()
+    resumed = subprocess.run(command(killed), env=one_device, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"{killed}: {items} items ({items} added, {kept} of them described by an interrupted build)" in resumed.stdout
+    assert not (killed / "pending.npy").exists()
+    (meta, got), (expected_meta, expected) = read_index(killed), read_index(tmp_path / "straight")
+    assert [e["item"] for e in meta["entries"]] == [
+        [p.replace(str(tmp_path / "straight"), str(killed)) for p in e["item"]] for e in expected_meta["entries"]]
+    np.testing.assert_array_equal(got, expected)

@@ -24,7 +24,8 @@ import numpy as np
 from absl import app
 from ml_collections import config_flags
 
-from unipr3d_jax.cli import run_config_command
+from unipr3d_jax.cli import exit_at_once, run_config_command
+from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.data import vg_format
 from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
 from unipr3d_jax.evaluation import (
@@ -73,7 +74,16 @@ def _describer(config):
 
     model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
                                     compute_dtype=config.compute_dtype or None)
-    return Describer(model, variables, batch_size=config.batch_size, workers=config.workers)
+    return Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
+                     stall_timeout=config.stall_timeout)
+
+
+def _resume_settings(config, name: str, length: int, describer) -> dict:
+    """What a pass's stored descriptors depend on: a rerun with the same workdir continues them only if these
+    match."""
+    return {"checkpoint": str(config.checkpoint), "stored_lora": config.stored_lora,
+            "compute_dtype": config.compute_dtype, "image_size": list(config.image_size), "dataset": name,
+            "sequence_length": length, "batch_size": describer.batch_size}
 
 
 def run(config) -> dict:
@@ -100,9 +110,10 @@ def run(config) -> dict:
             outcome = score(places, precomputed["database"], precomputed["queries"], ks, top_k, config.chunk_size,
                             config.search_mode, config.search_backend)
         else:
-            outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k,
-                                      workdir / f"{result_name}_database.npy", np.dtype(config.store_dtype),
-                                      config.chunk_size, config.search_mode, config.search_backend)
+            outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k, workdir / result_name,
+                                      np.dtype(config.store_dtype), config.chunk_size, config.search_mode,
+                                      config.search_backend, _resume_settings(config, name, length, describer),
+                                      config.resume)
         if not lead:
             continue
         np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
@@ -134,6 +145,9 @@ def check_config(config) -> None:
     for key in ("top_k", "batch_size", "chunk_size", "sequence_length"):
         if not isinstance(config[key], int) or config[key] < 1:
             problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
+    if isinstance(config.stall_timeout, bool) or not isinstance(config.stall_timeout, (int, float)) or not (
+            config.stall_timeout >= 0):
+        problems.append(f"config.stall_timeout: must be seconds >= 0 (0: wait for ever), got {config.stall_timeout!r}")
     if not isinstance(config.save_predictions, int) or config.save_predictions < 0:
         problems.append(f"config.save_predictions: must be a number of queries (0: none), got "
                         f"{config.save_predictions!r}")
@@ -150,6 +164,8 @@ def check_config(config) -> None:
     if config.store_dtype not in [d.name for d in STORE_DTYPES]:
         problems.append(f"config.store_dtype: must be one of {[d.name for d in STORE_DTYPES]}, got "
                         f"{config.store_dtype!r}")
+    if not isinstance(config.resume, bool):
+        problems.append(f"config.resume: must be True or False, got {config.resume!r}")
     if config.search_mode not in SEARCH_MODES:
         problems.append(f"config.search_mode: must be one of {SEARCH_MODES}, got {config.search_mode!r}")
     if problems:
@@ -162,6 +178,8 @@ def main(argv) -> int:
     try:
         check_config(_CONFIG.value)
         run(_CONFIG.value)
+    except InputStalled as error:  # a stuck reader thread would keep the process from exiting
+        exit_at_once(str(error))
     except (ValueError, OSError) as error:  # bad settings, datasets, checkpoints or descriptors; unreadable files
         print(f"error: {error}", file=sys.stderr)
         return 2

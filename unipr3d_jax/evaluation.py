@@ -15,6 +15,7 @@ import numpy as np
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
+from unipr3d_jax.pass_progress import PassProgress
 from unipr3d_jax import retrieval
 from unipr3d_jax.match_grids import write_match_grid
 
@@ -23,25 +24,34 @@ SEARCH_MODES = ("stream", "resident")
 
 
 def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 10), top_k: int | None = None,
-                    store_path: Path | None = None, store_dtype=np.float32, chunk_size: int = 65536,
-                    search_mode: str = "stream", search_backend: str = "auto") -> dict | None:
+                    stores: Path | None = None, store_dtype=np.float32, chunk_size: int = 65536,
+                    search_mode: str = "stream", search_backend: str = "auto",
+                    resume_settings: dict | None = None, resume: bool = True) -> dict | None:
     """Database pass, query pass, search and Recall@k of one evaluation set. Every process takes part in the
-    passes; process 0 searches and returns the outcome of `score` (the others None). `store_path`: the database
-    descriptors go to that memory-mapped file instead of host memory. Every image is checked to exist first, so a
-    missing one fails before minutes of describing."""
+    passes; process 0 searches and returns the outcome of `score` (the others None). `stores`: the descriptors
+    go to the memory-mapped files `<stores>_database.npy` (in `store_dtype`) and `<stores>_queries.npy` (float32)
+    instead of host memory; with `resume_settings` too, each pass records its progress beside its file and
+    continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over). Every image is checked to exist
+    first, so a missing one fails before minutes of describing."""
     _check_not_empty(places)
     places.check_files()
     load = LoadFrames(places.root, tuple(size_hw))
-    database = describer(places.database, load, desc=f"{places.name} database", store_path=store_path,
-                         store_dtype=store_dtype)
-    passes = {"database": describer.stats}
-    queries = describer(places.queries, load, desc=f"{places.name} queries")
-    passes["queries"] = describer.stats
+    passes, descriptors = {}, {}
+    for name, items, dtype in (("database", places.database, store_dtype), ("queries", places.queries, np.float32)):
+        path = None if stores is None else stores.with_name(f"{stores.name}_{name}.npy")
+        progress = None if path is None or resume_settings is None else PassProgress(
+            path, dict(resume_settings, pass_name=name, store_dtype=np.dtype(dtype).name), resume)
+        descriptors[name] = describer(items, load, desc=f"{places.name} {name}", store_path=path, store_dtype=dtype,
+                                      progress=progress)
+        passes[name] = describer.stats
     if jax.process_index() != 0:
         return None
-    outcome = score(places, database, queries, ks, top_k, chunk_size, search_mode, search_backend)
+    outcome = score(places, descriptors["database"], descriptors["queries"], ks, top_k, chunk_size, search_mode,
+                    search_backend)
     outcome["metrics"].update(describe_seconds=sum(p["seconds"] for p in passes.values()),
-                              dino_frames=sum(p["dino_frames"] for p in passes.values()))
+                              dino_frames=sum(p["dino_frames"] for p in passes.values()),
+                              resumed_items=sum(p["resumed"] for p in passes.values()),
+                              described_items=sum(p["described"] for p in passes.values()))
     return outcome
 
 

@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from unipr3d_jax.backbone import encode_frames
 from unipr3d_jax.data.pipelines import to_iterator
+from unipr3d_jax.pass_progress import PassProgress, agreed_start
 from unipr3d_jax.retrieval import DescriptorStore
 from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, process_rows, put_on_mesh,
                                   replicated)
@@ -163,10 +164,10 @@ class Describer:
     mesh (replicated, or split over its model axis). `stats` describes the last pass.
     """
 
-    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0):
+    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0, stall_timeout: float = 0):
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
-        self.model, self.workers = model, workers
+        self.model, self.workers, self.stall_timeout = model, workers, stall_timeout
         self.mesh = make_mesh() if mesh is None else mesh
         data = data_axis_size(self.mesh)
         self.batch_size = -(-batch_size // data) * data
@@ -175,29 +176,40 @@ class Describer:
         self.stats: dict = {}
 
     def __call__(self, items: Sequence[Sequence[str]], load: FrameLoader, *, desc: str = "describe",
-                 store_path: str | Path | None = None, store_dtype=np.float32,
-                 reuse_frames: bool | None = None) -> np.ndarray | None:
+                 store_path: str | Path | None = None, store_dtype=np.float32, reuse_frames: bool | None = None,
+                 progress: PassProgress | None = None) -> np.ndarray | None:
         """Descriptors of `items` in order. With `store_path` they go to a memory-mapped `.npy` file that process
-        0 writes and returns (other processes return None). `reuse_frames` (default: whenever items share frames)
-        sends each frame through DINOv2 once."""
+        0 writes and returns (other processes return None); with `progress` too, the pass records each finished
+        batch and continues where an earlier run of it stopped. `reuse_frames` (default: whenever items share
+        frames) sends each frame through DINOv2 once."""
         items, length = _checked(items, desc)
+        if progress is not None and store_path is None:
+            raise ValueError(f"{desc}: a resumable pass needs a store_path")
+        resumed = agreed_start(progress, len(items))
+        remaining = items[resumed:]  # whole batches were recorded, so the batches stay those of a full pass
         reuse_frames = shares_frames(items) if reuse_frames is None else reuse_frames
-        plan = plan_frame_cache(items, self.batch_size) if reuse_frames else plan_batches(len(items), self.batch_size)
+        plan = [] if not remaining else plan_frame_cache(remaining, self.batch_size) if reuse_frames else (
+            plan_batches(len(remaining), self.batch_size))
         rows = process_rows(self.mesh, self.batch_size)
-        batches = to_iterator(loaded_batches(plan, items, load, self.batch_size, rows), workers=self.workers)
-        out = _Output(store_path, len(items), self.model.config.descriptor_dim, store_dtype)
+        batches = to_iterator(loaded_batches(plan, remaining, load, self.batch_size, rows), workers=self.workers,
+                              stall_timeout=self.stall_timeout) if plan else iter(())
+        out = _Output(store_path, len(items), self.model.config.descriptor_dim, store_dtype, resumed)
         cache, start = None, time.perf_counter()
-        with tqdm(total=len(items) * length, desc=desc, unit="img", disable=jax.process_index() != 0,
-                  leave=False) as bar:
+        with tqdm(total=len(items) * length, initial=resumed * length, desc=desc, unit="img",
+                  disable=jax.process_index() != 0, leave=False) as bar:
             for batch, loaded in zip(plan, batches):
                 descriptors, cache = self._describe(batch, loaded, cache, length)
                 out.append(np.asarray(multihost_utils.process_allgather(descriptors, tiled=True))[:batch.count])
+                if progress is not None:
+                    out.record(progress)
                 bar.update(batch.count * length)
         seconds = time.perf_counter() - start
-        self.stats = {"items": len(items), "frames": len(items) * length, "batches": len(plan),
-                      "dino_frames": sum(b.frames_encoded for b in plan) if reuse_frames else len(items) * length,
+        described = len(remaining)
+        self.stats = {"items": len(items), "resumed": resumed, "described": described, "frames": described * length,
+                      "batches": len(plan),
+                      "dino_frames": sum(b.frames_encoded for b in plan) if reuse_frames else described * length,
                       "batch_size": self.batch_size, "seconds": seconds,
-                      "images_per_second": len(items) * length / seconds}
+                      "images_per_second": described * length / seconds if described else 0.0}
         return out.result()
 
     def _describe(self, batch: Batch, loaded: dict, cache, length: int):
@@ -233,13 +245,21 @@ def _checked(items, desc: str) -> tuple[list[tuple[str, ...]], int]:
 
 
 class _Output:
-    """Descriptor rows as they come: kept in host memory, or appended to a memory-mapped store by process 0."""
+    """Descriptor rows as they come: kept in host memory, or appended to a memory-mapped store by process 0 (after
+    the `resumed` rows an earlier run left there)."""
 
-    def __init__(self, store_path, count: int, dim: int, dtype):
+    def __init__(self, store_path, count: int, dim: int, dtype, resumed: int = 0):
         self.in_memory = store_path is None
         self.rows: list[np.ndarray] = []
         lead = jax.process_index() == 0
-        self.store = DescriptorStore(store_path, count, dim, dtype) if store_path is not None and lead else None
+        self.store = DescriptorStore(store_path, count, dim, dtype, resumed) if store_path is not None and lead else (
+            None)
+
+    def record(self, progress: PassProgress) -> None:
+        """Flushes the store and records how many rows it holds, so a kill after this loses nothing before."""
+        if self.store is not None:
+            self.store.flush()
+            progress.record(len(self.store.array), self.store.filled)
 
     def append(self, rows: np.ndarray) -> None:
         if self.store is not None:

@@ -28,11 +28,13 @@ from unipr3d_jax.data.tables import as_numbers, read_csv
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES, VG_NAME_FIELDS, utm_of
 from unipr3d_jax.folder_lock import FolderLock
 from unipr3d_jax.match_grids import write_match_grid
+from unipr3d_jax.pass_progress import PassProgress, ResumeRefused
 from unipr3d_jax.retrieval import search
 
 INDEX_FILE = "index.json"
 LEGACY_DESCRIPTORS = "descriptors.npy"  # indexes built before descriptors files were numbered
 BUILD_LOCK = "build.lock"  # held by the build running on the index
+PENDING_FILE = "pending.npy"  # a running or interrupted build's descriptors, with its progress record beside it
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
 EARTH_RADIUS = 6371000.0
 
@@ -115,13 +117,31 @@ def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
             for i in range(len(frames) - sequence_length + 1)]
 
 
-def describe(model, variables, items: list[list[str]], size_hw, batch_size: int) -> np.ndarray:
-    """Descriptors of the items `make_items` made, on every device; the frames that overlapping windows share go
-    through DINOv2 once (unipr3d_jax.inference)."""
+def describe(model, variables, items: list[list[str]], size_hw, batch_size: int,
+             progress: PassProgress | None = None) -> tuple[np.ndarray, dict]:
+    """(descriptors, the pass's stats) of the items `make_items` made, on every device; the frames that
+    overlapping windows share go through DINOv2 once (unipr3d_jax.inference). With `progress`, into its store,
+    continuing what an interrupted build of the same items left there."""
     from unipr3d_jax.inference import Describer
 
-    return Describer(model, variables, batch_size=batch_size)(items, LoadFrames(Path(), tuple(size_hw)),
-                                                             desc="describing")
+    describer = Describer(model, variables, batch_size=batch_size)
+    descriptors = describer(items, LoadFrames(Path(), tuple(size_hw)), desc="describing",
+                            store_path=None if progress is None else progress.store, progress=progress)
+    return descriptors, describer.stats
+
+
+def _pending(index: Path, identity: dict, items: list[list[str]]) -> PassProgress:
+    """The store of this build's descriptors until the index names them: an interrupted build of the same items
+    continues there; one of other items or settings is described again from the start."""
+    digest = hashlib.sha256(json.dumps(items).encode()).hexdigest()
+    progress = PassProgress(index / PENDING_FILE, {"identity": identity, "items_sha256": digest})
+    try:
+        progress.items_done(len(items))
+    except ResumeRefused:
+        print(f"{index}: the unfinished build left there was of other images or settings; describing from the "
+              "start", file=sys.stderr)
+        progress = PassProgress(progress.store, progress.settings, resume=False)
+    return progress
 
 
 def _item_position(item, positions):
@@ -155,13 +175,17 @@ def _build(args) -> int:
     frames = list_frames(Path(args.images), index / "frames", args.video_stride)
     positions = positions_of(frames, args.positions)
     items = make_items(frames, args.sequence_length)
-    descriptors = describe(model, variables, items, args.image_size, args.batch_size)
+    pending = _pending(index, identity, items)
+    descriptors, stats = describe(model, variables, items, args.image_size, args.batch_size, pending)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
         descriptors = np.concatenate([old_descriptors, descriptors])
         entries = old["entries"] + entries
     write_index(index, identity, entries, descriptors, 0 if old is None else old.get("generation", 0) + 1)
-    print(f"{index}: {len(entries)} items ({len(items)} added), descriptors {descriptors.shape}")
+    for part in (pending.path, pending.store):  # after the index names the descriptors: a kill before keeps them
+        part.unlink()
+    resumed = f", {stats['resumed']} of them described by an interrupted build" if stats["resumed"] else ""
+    print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors {descriptors.shape}")
     return 0
 
 
@@ -218,7 +242,7 @@ def query(args) -> int:
         return 1
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
-    descriptors = describe(model, variables, items, identity["size"], args.batch_size)
+    descriptors, _ = describe(model, variables, items, identity["size"], args.batch_size)
     k = min(args.top_k, len(database))
     distances, neighbours = search(descriptors, database, k)
     positions = positions_of(frames, args.positions)

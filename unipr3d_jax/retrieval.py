@@ -285,16 +285,26 @@ STORE_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
 
 
 class DescriptorStore:
-    """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size."""
+    """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size; with `resumed`
+    rows, the file an earlier run left is continued after them (its shape and dtype must be these)."""
 
-    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32):
+    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32, resumed: int = 0):
         if np.dtype(dtype) not in STORE_DTYPES:
             raise ValueError(f"{path}: descriptors are stored as float32 or float16, not {np.dtype(dtype)} (an "
                              "integer type would round every value to 0)")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))
-        self.filled = 0
+        if resumed:
+            self.array = np.lib.format.open_memmap(self.path, mode="r+")
+            if self.array.shape != (count, dim) or self.array.dtype != np.dtype(dtype):
+                raise ValueError(f"{path}: holds {self.array.shape} {self.array.dtype} descriptors, not the "
+                                 f"({count}, {dim}) {np.dtype(dtype)} its progress record describes")
+        else:
+            self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))
+        self.filled = resumed
+
+    def flush(self) -> None:
+        self.array.flush()
 
     def append(self, rows: np.ndarray) -> None:
         end = self.filled + len(rows)
