@@ -76,6 +76,9 @@ TABLES = {
                    percent(r["exact_fraction"]), ms(r["ms_per_image"])])),
     "input-pipeline": (["input_pipeline"], ["source", "decoding worker processes", "images/s"],
                        each(lambda r: [r["source"], r["workers"], count(r["images_per_s"])])),
+    "worker-soak": (["worker_soak"], ["source", "iterations", "resumed exactly", "hung", "seconds per iteration"],
+                    each(lambda r: [r["source"], r["iterations"], r["resumed_exactly"], r["hung"],
+                                    f"{r['seconds_per_iteration']:.1f} s"])),
     "inference-devices": (["inference_devices_small_112x140"], [
         "devices", "rows per device", "compilations", "first pass (with compile)", "steady pass", "images/s"],
         each(lambda r: [r["devices"], r["per_device_batch"], r["compiles"], seconds(r["first_pass_s"]),
