@@ -324,18 +324,15 @@ def test_a_failure_to_draw_predictions_keeps_the_results_and_is_reported_after_t
 
 @pytest.mark.parametrize("command", ["convert", "export"])
 def test_a_full_disk_is_one_error_line_and_leaves_nothing(tmp_path, fixtures_dir, command):
-    import resource
-
-    def small_files():  # files may not grow past 64 KiB: the writes fail as on a full disk (EFBIG, not a signal)
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536))
-
+    # Files may not grow past 64 KiB: the writes fail as on a full disk (EFBIG, not a signal). Set by the shell, not
+    # by a preexec_fn: Python code between fork and exec in this (multithreaded JAX) process could deadlock.
+    small_files = ["bash", "-c", 'ulimit -f 64 && trap "" XFSZ && exec "$@"', "bash"]
     model = fixtures_dir / "model_dir_v0" / "unipr3d_tiny"
     arguments = {"convert": [str(fixtures_dir / "unipr3d_tiny.safetensors"), "--dino-num-heads", "4"],
                  "export": [str(model), "--format", "stablehlo", "--image-size", "42x56"]}[command]
     out = tmp_path / "out"
-    finished = subprocess.run([sys.executable, "-m", f"unipr3d_jax.{command}", *arguments[:1], str(out),
-                               *arguments[1:]], capture_output=True, text=True, preexec_fn=small_files, timeout=300)
+    finished = subprocess.run([*small_files, sys.executable, "-m", f"unipr3d_jax.{command}", *arguments[:1], str(out),
+                               *arguments[1:]], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 1
     errors = [line for line in finished.stderr.strip().splitlines() if not line.startswith("load_unipr3d(")]
     assert len(errors) == 1 and errors[0].startswith(f"error: {out}: not written ("), finished.stderr[-3000:]

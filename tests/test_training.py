@@ -109,6 +109,39 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
 
 
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 3 MiB filesystem (a tmpfs; mounting one needs root): room for one checkpoint of the tiny run, not
+    two."""
+    disk = tmp_path / "small_disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)], capture_output=True,
+                             text=True)
+    if mounted.returncode:
+        pytest.skip(f"this machine does not let the tests mount a tmpfs ({mounted.stderr.strip()})")
+    yield disk
+    subprocess.run(["umount", "--lazy", str(disk)], check=True)
+
+
+@pytest.mark.slow
+def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(world, tmp_path, small_disk):
+    straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    full = subprocess.run(_command(world, small_disk / "run", 8), capture_output=True, text=True, env=FAST_COMPILE)
+    lines = [line for line in full.stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+    assert full.returncode == 2 and len(lines) == 1, full.stderr[-3000:]  # one line: no traceback, no log
+    assert lines[0].startswith(f"error: {small_disk / 'run' / 'checkpoints'}: cannot write the checkpoint of step 8 (")
+    assert lines[0].endswith("; the earlier checkpoints [4] are intact"), lines[0]
+    moved = tmp_path / "bigger_disk" / "run"
+    shutil.copytree(small_disk / "run", moved)
+    resumed = subprocess.run(_command(world, moved, 8), capture_output=True, text=True, env=FAST_COMPILE)
+    assert resumed.returncode == 0 and "at step 4" in resumed.stderr, resumed.stderr[-3000:]
+    assert straight.wait() == 0
+    assert [r["loss"] for r in read_metrics(moved)] == [r["loss"] for r in read_metrics(tmp_path / "straight")]
+    a, b = _variables(tmp_path / "straight"), _variables(moved)
+    for path in a:
+        np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
+
+
 @pytest.mark.slow
 def test_a_damaged_latest_checkpoint_is_set_aside_and_the_run_resumes_from_the_one_before_from_tfds(world,
                                                                                                    tmp_path):

@@ -15,6 +15,7 @@ import orbax.checkpoint as ocp
 
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.training.step import TrainState
+from unipr3d_jax.weights.model_dir import quiet_orbax_failures
 
 
 class CheckpointWriteError(OSError):
@@ -36,6 +37,7 @@ class TrainCheckpoints:
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                enable_async_checkpointing=jax.default_backend() != "cpu")
         self._manager = ocp.CheckpointManager(Path(directory).absolute(), options=options)
+        quiet_orbax_failures()  # a failed save is raised here as CheckpointWriteError, one line
         self._every = every_steps
         self._last_saved = self._manager.latest_step()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -15,19 +16,30 @@ class MetricsLog:
         self._active = jax.process_index() == 0
         if not self._active:
             return
-        from tensorboardX import SummaryWriter
+        # tensorboardX's plain events file: its SummaryWriter adds a writer thread and an exit hook, which retry (and
+        # print) a flush that a full disk refused
+        from tensorboardX.event_file_writer import EventsWriter
 
         self._jsonl = open(Path(workdir) / "metrics.jsonl", "a")
-        self._tensorboard = SummaryWriter(str(Path(workdir) / "tensorboard"))
+        (Path(workdir) / "tensorboard").mkdir(exist_ok=True)
+        self._tensorboard = EventsWriter(str(Path(workdir) / "tensorboard" / "events"))
 
     def write(self, step: int, kind: str, values: dict) -> None:
         if not self._active:
             return
+        from tensorboardX.proto.event_pb2 import Event
+        from tensorboardX.summary import scalar
+
         values = {k: float(v) for k, v in values.items()}
-        self._jsonl.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
-        self._jsonl.flush()
-        for name, value in values.items():
-            self._tensorboard.add_scalar(f"{kind}/{name}", value, step)
+        try:
+            self._jsonl.write(json.dumps({"step": step, "kind": kind, **values}) + "\n")
+            self._jsonl.flush()
+            for name, value in values.items():
+                self._tensorboard.write_event(Event(wall_time=time.time(), step=step,
+                                                    summary=scalar(f"{kind}/{name}", value)))
+            self._tensorboard.flush()  # TensorBoard shows each record as it comes
+        except OSError as error:
+            raise OSError(f"{self._jsonl.name}: cannot write the {kind} metrics of step {step} ({error})") from error
 
     def close(self) -> None:
         if self._active:

@@ -10,7 +10,6 @@ existed (with `conversion_report.json` instead of `provenance.json`) are version
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -82,10 +81,10 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     try:
-        with _failures_raised_not_logged():
-            checkpointer = this_process_checkpointer()
-            checkpointer.save(staging / VARIABLES_DIR, variables)
-            checkpointer.wait_until_finished()
+        quiet_orbax_failures()
+        checkpointer = this_process_checkpointer()
+        checkpointer.save(staging / VARIABLES_DIR, variables)
+        checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
         (staging / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
         if dst.exists():
@@ -98,16 +97,20 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
     return dst
 
 
-@contextlib.contextmanager
-def _failures_raised_not_logged():
-    """Orbax logs a failed write's traceback from each of its threads, then raises it: the caller reports it once."""
+class _FailuresOrbaxRaises(logging.Filter):
+    """Orbax logs a failed write (with tracebacks) from each of its background threads, then raises it where the
+    save is awaited: the callers (model directories, training checkpoints) report that once, in one line. Its
+    warnings still show."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno >= logging.ERROR and "orbax" in Path(record.pathname).parts)
+
+
+def quiet_orbax_failures() -> None:
+    """Keeps the tracebacks Orbax logs for the failures it raises out of absl's log (once per process)."""
     logger = logging.getLogger("absl")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
+    if not any(isinstance(f, _FailuresOrbaxRaises) for f in logger.filters):
+        logger.addFilter(_FailuresOrbaxRaises())
 
 
 def is_model_dir(path: Path) -> bool:
