@@ -67,3 +67,27 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     databases = [np.load(tmp_path / name / "msls_val_seq_database.npy") for name in ("two_processes", "one_process")]
     np.testing.assert_allclose(*databases, rtol=0, atol=FLOAT32_ATOL)
     assert not (tmp_path / "two_processes" / "results.json.partial").exists()
+
+    # Both processes resume from the batch process 0 recorded: as if killed after the first database batch.
+    workdir = tmp_path / "two_processes"
+    record = workdir / "msls_val_seq_database.npy.progress.json"
+    assert json.loads(record.read_text())["done"] == results[0]["num_database"]
+    record.write_text(json.dumps(dict(json.loads(record.read_text()), done=3)))
+    store = np.load(workdir / "msls_val_seq_database.npy", mmap_mode="r+")
+    store[3:] = 0  # what the killed run had not written
+    store.flush()
+    del store
+    address = f"localhost:{free_port()}"
+    hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", workdir, "--config.distributed.enabled=True",
+                                    f"--config.distributed.coordinator_address={address}",
+                                    "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}"),
+                              cwd=REPO, env=one_device_each, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outputs = [h.communicate(timeout=600) for h in hosts]
+    assert all(h.returncode == 0 for h in hosts), "\n\n".join(e[-2500:] for _, e in outputs)
+    resumed = json.loads((workdir / "results.json").read_text())["msls_val_seq"]
+    assert resumed["resumed_items"] == 3 + results[0]["num_queries"]
+    assert resumed["described_items"] == results[0]["num_database"] - 3
+    np.testing.assert_array_equal(np.load(workdir / "msls_val_seq_database.npy"), databases[0])  # same program
+    with np.load(workdir / "msls_val_seq_predictions.npz") as again:
+        np.testing.assert_array_equal(again["predictions"], saved[0]["predictions"])
