@@ -24,21 +24,21 @@ SEARCH_MODES = ("stream", "resident")
 
 
 def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 10), top_k: int | None = None,
-                    stores: Path | None = None, store_dtype=np.float32, chunk_size: int = 65536,
+                    store_prefix: Path | None = None, store_dtype=np.float32, chunk_size: int = 65536,
                     search_mode: str = "stream", search_backend: str = "auto",
                     resume_settings: dict | None = None, resume: bool = True) -> dict | None:
     """Database pass, query pass, search and Recall@k of one evaluation set. Every process takes part in the
-    passes; process 0 searches and returns the outcome of `score` (the others None). `stores`: the descriptors
-    go to the memory-mapped files `<stores>_database.npy` (in `store_dtype`) and `<stores>_queries.npy` (float32)
-    instead of host memory; with `resume_settings` too, each pass records its progress beside its file and
-    continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over). Every image is checked to exist
-    first, so a missing one fails before minutes of describing."""
+    passes; process 0 searches and returns the outcome of `score` (the others None). `store_prefix`: the
+    descriptors go to the memory-mapped files `<prefix>_database.npy` (in `store_dtype`) and `<prefix>_queries.npy`
+    (float32) instead of host memory; with `resume_settings` too, each pass records its progress beside its file
+    and continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over).
+    Every image is checked to exist first, so a missing one fails before minutes of describing."""
     _check_not_empty(places)
     places.check_files()
     load = LoadFrames(places.root, tuple(size_hw))
     passes, descriptors = {}, {}
     for name, items, dtype in (("database", places.database, store_dtype), ("queries", places.queries, np.float32)):
-        path = None if stores is None else stores.with_name(f"{stores.name}_{name}.npy")
+        path = None if store_prefix is None else store_prefix.with_name(f"{store_prefix.name}_{name}.npy")
         progress = None if path is None or resume_settings is None else PassProgress(
             path, dict(resume_settings, pass_name=name, store_dtype=np.dtype(dtype).name), resume)
         descriptors[name] = describer(items, load, desc=f"{places.name} {name}", store_path=path, store_dtype=dtype,
