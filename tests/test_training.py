@@ -181,8 +181,15 @@ def test_sigterm_saves_and_stops(world, tmp_path):
 def _decoding_workers(pid: int) -> list[int]:
     """The grain worker processes a process has spawned, from any of its threads (not multiprocessing's resource
     tracker)."""
-    children = [c for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
-    return sorted(int(c) for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())
+    children = [c for task in Path(f"/proc/{pid}/task").iterdir() for c in _proc_file(task / "children").split()]
+    return sorted(int(c) for c in children if b"spawn_main" in _proc_file(Path(f"/proc/{c.decode()}/cmdline")))
+
+
+def _proc_file(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:  # the thread or process ended meanwhile
+        return b""
 
 
 @pytest.mark.slow
