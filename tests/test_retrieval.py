@@ -5,14 +5,8 @@ import numpy as np
 import pytest
 from numerics import assert_same_neighbours
 
-from unipr3d_jax.retrieval import (
-    DescriptorStore,
-    brute_force_search,
-    query_block_for,
-    recall_at_k,
-    search,
-    search_backend,
-)
+from unipr3d_jax.retrieval import DescriptorStore, brute_force_search, recall_at_k, search, search_backend
+from unipr3d_jax.retrieval.exact import query_block_for
 
 
 def test_recall_on_a_worked_example():
@@ -90,14 +84,14 @@ def test_store_refuses_overflow_and_short_files(tmp_path):
 
 
 def test_resident_search_refuses_a_database_over_the_devices_memory(monkeypatch):
-    from unipr3d_jax import retrieval
+    from unipr3d_jax.retrieval import memory, resident_search
 
     database = np.zeros((800, 16), np.float32)  # 100 rows of 64 bytes on each of 8 devices: 6,400 bytes a shard
-    monkeypatch.setattr(retrieval, "free_device_bytes", lambda device: 12_000)  # a device with less than twice that
+    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 12_000)  # a device with less than twice that
     with pytest.raises(ValueError, match=r"search_mode 'resident': the database \(800 x 16\) needs 0.00 GiB on each "
                                          r"of 8 devices, over half of the 0.00 GiB free on the fullest; use "
                                          r"search_mode 'stream'"):
-        retrieval.resident_search(database[:3], database, 5)
-    monkeypatch.setattr(retrieval, "free_device_bytes", lambda device: 12_800)
-    assert retrieval.resident_search(database[:3], database, 5)[1].shape == (3, 5)
-    assert retrieval.free_device_bytes(jax.local_devices()[0]) > 0  # the host's share on CPU
+        resident_search(database[:3], database, 5)
+    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 12_800)
+    assert resident_search(database[:3], database, 5)[1].shape == (3, 5)
+    assert memory.free_device_bytes(jax.local_devices()[0]) > 0  # the host's share on CPU

@@ -16,7 +16,7 @@ from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.pass_progress import PassProgress
-from unipr3d_jax import retrieval
+from unipr3d_jax.retrieval import exact, recall_at_k
 from unipr3d_jax.match_grids import write_match_grid
 
 
@@ -73,23 +73,23 @@ def score(places: PlaceSet, database: np.ndarray, queries: np.ndarray, ks=(1, 5,
                          f"but the set has {len(places.database)} and {len(places.queries)}")
     if search_mode not in SEARCH_MODES:
         raise ValueError(f"search_mode must be one of {SEARCH_MODES}, got {search_mode!r}")
-    backend = retrieval.search_backend(search_backend) if search_mode == "stream" else "jax"
+    backend = exact.search_backend(search_backend) if search_mode == "stream" else "jax"
     if search_mode == "resident" and search_backend == "faiss":
         raise ValueError("search_mode 'resident' searches with JAX; the faiss backend streams (search_mode 'stream')")
     if not ks or any(not isinstance(k, (int, np.integer)) or k < 1 for k in ks):
         raise ValueError(f"ks must be positive integers, got {tuple(ks)}")
     top_k = top_k or max(ks)
-    retrieval.check_finite_rows(database, f"{places.name} database", chunk_size)
-    retrieval.check_finite_rows(queries, f"{places.name} queries", chunk_size)
+    exact.check_finite_rows(database, f"{places.name} database", chunk_size)
+    exact.check_finite_rows(queries, f"{places.name} queries", chunk_size)
     start = time.perf_counter()
     if search_mode == "stream":
-        distances, predictions = retrieval.search(queries, database, top_k, chunk_size, backend=backend)
+        distances, predictions = exact.search(queries, database, top_k, chunk_size, backend=backend)
     else:
-        distances, predictions = retrieval.resident_search(queries, database, top_k)
+        distances, predictions = exact.resident_search(queries, database, top_k)
     metrics = {"num_queries": len(queries), "num_database": len(database), "descriptor_dim": int(database.shape[1]),
                "search_backend": backend}
     if places.positives is not None:
-        recalls = retrieval.recall_at_k(predictions, places.positives, ks)
+        recalls = recall_at_k(predictions, places.positives, ks)
         metrics.update({f"R@{k}": 100.0 * r for k, r in recalls.items()})
     metrics["search_seconds"] = time.perf_counter() - start
     return {"metrics": metrics, "predictions": predictions, "distances": distances}

@@ -1,4 +1,4 @@
-"""Exact nearest-neighbour search over descriptor databases of any size, and Recall@k as the field computes it.
+"""Exact nearest-neighbour search over descriptor databases of any size.
 
 `search` streams the database in chunks and keeps a running top-K per query, so memory is bounded by the chunk (and,
 with JAX, a block of queries), not by the database or the number of queries; the database can live in a
@@ -12,35 +12,19 @@ from __future__ import annotations
 
 import functools
 import importlib.util
-import mmap
-import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from unipr3d_jax.retrieval.memory import check_resident_fit, device_rows_dtype
+from unipr3d_jax.retrieval.store import read_chunks
+
 # Float32 distances of one query block to one chunk, with one working copy: the search's memory beyond the chunk.
 DISTANCE_BUDGET_BYTES = 32 * 2**20  # 64 queries per 65,536-row chunk: the fastest block measured on CPU
 SEARCH_BACKENDS = ("auto", "jax", "faiss")
-
-
-def recall_at_k(predictions: np.ndarray, positives: Sequence[np.ndarray], ks=(1, 5, 10)) -> dict[int, float]:
-    """Fraction of queries with a true positive among their first k predictions, for each k; a query without
-    positives counts as a miss (readers drop such queries where the protocol does)."""
-    predictions = np.asarray(predictions)
-    if len(predictions) != len(positives):
-        raise ValueError(f"{len(predictions)} prediction rows for {len(positives)} queries")
-    if max(ks) > predictions.shape[1]:
-        raise ValueError(f"k={max(ks)} needs at least {max(ks)} predictions per query, got {predictions.shape[1]}")
-    first_hit = np.full(len(predictions), np.inf)
-    for q, (row, truth) in enumerate(zip(predictions, positives)):
-        hits = np.flatnonzero(np.isin(row, truth))
-        if hits.size:
-            first_hit[q] = hits[0]
-    return {k: float(np.mean(first_hit < k)) for k in ks}
 
 
 def _squared_distances(queries, rows):
@@ -81,7 +65,7 @@ def check_finite_rows(descriptors, what: str, chunk_size: int = 65536) -> None:
     """Raises naming how many rows (and the first ones) hold NaN or infinite values: such a row would silently drop
     out of every ranking, or rank nothing. Reads a memory-mapped array chunk by chunk."""
     bad = []
-    for start, rows in _chunks(descriptors, chunk_size):
+    for start, rows in read_chunks(descriptors, chunk_size):
         bad += (start + np.flatnonzero(~np.isfinite(rows).all(axis=1))).tolist()
     if bad:
         raise ValueError(f"{what}: {len(bad)} of {len(descriptors)} descriptors hold NaN or infinite values "
@@ -151,7 +135,7 @@ def search(queries, database, k: int, chunk_size: int = 65536, devices: Sequence
     best_i = jax.device_put(np.full((num_blocks, width, k), -1, np.int32), by_query)
     replicated = NamedSharding(mesh, PartitionSpec())
     placed = device_rows_dtype(database.dtype, devices)
-    for start, rows in _chunks(database, chunk_size):
+    for start, rows in read_chunks(database, chunk_size):
         previous = best_d
         best_d, best_i = _merge_chunk(q, jax.device_put(rows.astype(placed, copy=False), replicated), start, best_d,
                                       best_i, k)
@@ -168,41 +152,12 @@ def _faiss_search(queries, database, k: int, chunk_size: int):
     knn = functools.partial(faiss.knn_gpu, faiss.StandardGpuResources()) if faiss.get_num_gpus() else faiss.knn
     best_d = np.full((len(queries), 0), np.inf, np.float32)
     best_i = np.full((len(queries), 0), -1, np.int64)
-    for start, rows in _chunks(database, chunk_size):
+    for start, rows in read_chunks(database, chunk_size):
         chunk_d, chunk_i = knn(queries, np.ascontiguousarray(rows, np.float32), min(k, len(rows)))
         all_d, all_i = np.concatenate([best_d, chunk_d], 1), np.concatenate([best_i, start + chunk_i], 1)
         order = np.lexsort((all_i, all_d), axis=1)[:, :k]
         best_d, best_i = np.take_along_axis(all_d, order, 1), np.take_along_axis(all_i, order, 1)
     return best_d, best_i
-
-
-def device_rows_dtype(dtype, devices) -> np.dtype:
-    """The dtype database rows are placed on `devices` in: as stored, except float16 on CPU devices, widened on the
-    host. XLA's CPU code converts float16 with F16C instructions, which older x86 CPUs lack (the program then fails
-    to link), and a CPU device's memory is the host's anyway."""
-    if np.dtype(dtype) == np.float16 and any(d.platform == "cpu" for d in devices):
-        return np.dtype(np.float32)
-    return np.dtype(dtype)
-
-
-def free_device_bytes(device) -> int:
-    """What `device` can still allocate: its allocator's limit less what is in use (accelerators), or the host's
-    available memory shared by the host's CPU devices (CPU devices report no allocator statistics)."""
-    stats = device.memory_stats()
-    if stats and "bytes_limit" in stats:
-        return stats["bytes_limit"] - stats.get("bytes_in_use", 0)
-    available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    return available // len([d for d in jax.local_devices() if d.platform == device.platform])
-
-
-def check_resident_fit(shard_bytes: int, devices, shape) -> None:
-    """Refuses a resident database whose shard would take more than half of a device's free memory (the rest is
-    for the distances of a query block and the merge)."""
-    free = min(free_device_bytes(d) for d in devices)
-    if 2 * shard_bytes > free:
-        raise ValueError(f"search_mode 'resident': the database ({shape[0]:,} x {shape[1]}) needs "
-                         f"{shard_bytes / 2**30:.2f} GiB on each of {len(devices)} devices, over half of the "
-                         f"{free / 2**30:.2f} GiB free on the fullest; use search_mode 'stream' (any size)")
 
 
 def resident_search(queries, database, k: int, devices: Sequence | None = None, query_block: int = 1024):
@@ -256,23 +211,6 @@ def _resident_top_k(mesh, shard_rows: int, num_database: int, k: int):
                                  out_specs=(PartitionSpec(), PartitionSpec()), check_vma=False))
 
 
-def _chunks(database, chunk_size: int):
-    """(start, rows) over the database. A memory-mapped file is read with plain reads instead of through the
-    mapping, so the pages already searched do not accumulate in the process's memory."""
-    # Only a whole mapping: a slice of a memmap keeps its parent's `offset`, which would misplace the reads.
-    if isinstance(database, np.memmap) and isinstance(database.base, mmap.mmap) and database.flags.c_contiguous:
-        row_bytes = database.dtype.itemsize * database.shape[1]
-        with open(database.filename, "rb") as f:
-            for start in range(0, len(database), chunk_size):
-                count = min(chunk_size, len(database) - start)
-                f.seek(database.offset + start * row_bytes)
-                rows = np.fromfile(f, database.dtype, count * database.shape[1]).reshape(count, -1)
-                yield start, rows
-        return
-    for start in range(0, len(database), chunk_size):
-        yield start, np.asarray(database[start:start + chunk_size])
-
-
 def brute_force_search(queries, database, k: int):
     """The reference for tests and small sets: float64 distances, stable argsort."""
     queries, database = np.asarray(queries, np.float64), np.asarray(database, np.float64)
@@ -281,42 +219,3 @@ def brute_force_search(queries, database, k: int):
     return np.take_along_axis(distances, order, axis=1), order
 
 
-STORE_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
-
-
-class DescriptorStore:
-    """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size; with `resumed`
-    rows, the file an earlier run left is continued after them (its shape and dtype must be these)."""
-
-    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32, resumed: int = 0):
-        if np.dtype(dtype) not in STORE_DTYPES:
-            raise ValueError(f"{path}: descriptors are stored as float32 or float16, not {np.dtype(dtype)} (an "
-                             "integer type would round every value to 0)")
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if resumed:
-            self.array = np.lib.format.open_memmap(self.path, mode="r+")
-            if self.array.shape != (count, dim) or self.array.dtype != np.dtype(dtype):
-                raise ValueError(f"{path}: holds {self.array.shape} {self.array.dtype} descriptors, not the "
-                                 f"({count}, {dim}) {np.dtype(dtype)} its progress record describes")
-        else:
-            self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))
-        self.filled = resumed
-
-    def flush(self) -> None:
-        self.array.flush()
-
-    def append(self, rows: np.ndarray) -> None:
-        end = self.filled + len(rows)
-        if end > len(self.array):
-            raise ValueError(f"{self.path}: {end} rows exceed the declared {len(self.array)}")
-        self.array[self.filled:end] = rows
-        self.filled = end
-
-    def close(self) -> np.ndarray:
-        """Flushes and returns a read-only memory map of the finished file."""
-        if self.filled != len(self.array):
-            raise ValueError(f"{self.path}: {self.filled} of {len(self.array)} rows written")
-        self.array.flush()
-        del self.array
-        return np.load(self.path, mmap_mode="r")

@@ -1,0 +1,164 @@
+"""Approximate nearest-neighbour indexes (faiss IVF-Flat, IVF-PQ, HNSW) over a descriptor database, saved as one
+versioned safetensors file that holds the serialised index and the parameters it was built with.
+
+Distances are squared L2, as exact search gives them; recall against exact search is the price (measured in
+benchmarks/approximate_search.py). Published protocols search exactly: exact stays the default everywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from unipr3d_jax.retrieval.store import read_chunks
+
+INDEX_KINDS = ("exact", "ivf_flat", "ivf_pq", "hnsw")
+FORMAT = "unipr3d-approximate-index"
+FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class IndexSettings:
+    """How an index is built (kind, nlist, pq_m, pq_bits, hnsw_m, ef_construction, train_size) and searched
+    (nprobe: IVF cells visited per query; ef_search: HNSW's candidate list)."""
+
+    kind: str = "exact"
+    nlist: int = 1024  # IVF cells; faiss wants about 39 training rows per cell or more
+    pq_m: int = 64  # IVF-PQ sub-quantizers: pq_m * pq_bits / 8 bytes per database row
+    pq_bits: int = 8
+    hnsw_m: int = 32  # HNSW neighbours per node
+    ef_construction: int = 200
+    train_size: int = 100_000  # database rows (evenly spaced) that train the IVF quantizers
+    nprobe: int = 16
+    ef_search: int = 128
+
+    def problems(self, dim: int | None = None) -> list[str]:
+        """What is wrong with these settings (for vectors of `dim` values where given), each naming its key."""
+        if self.kind not in INDEX_KINDS:
+            return [f"kind: must be one of {INDEX_KINDS}, got {self.kind!r}"]
+        found = [f"{key}: must be a positive integer, got {getattr(self, key)!r}"
+                 for key in ("nlist", "pq_m", "pq_bits", "hnsw_m", "ef_construction", "train_size", "nprobe",
+                             "ef_search")
+                 if isinstance(getattr(self, key), bool) or not isinstance(getattr(self, key), int)
+                 or getattr(self, key) < 1]
+        if self.kind == "ivf_pq" and not found and dim is not None and dim % self.pq_m:
+            found.append(f"pq_m: must divide the descriptor dimension {dim}, got {self.pq_m}")
+        if self.kind == "ivf_pq" and not found and self.pq_bits > 16:
+            found.append(f"pq_bits: at most 16, got {self.pq_bits}")
+        return found
+
+    def build_settings(self) -> dict:
+        """The settings an index's content depends on (nprobe and ef_search apply at query time)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in ("nprobe", "ef_search")}
+
+    def factory(self) -> str:
+        # "np": no polysemous training, which faiss's factory turns on for PQ (for Hamming filtering, unused here)
+        # and which costs seconds even on small samples.
+        return {"ivf_flat": f"IVF{self.nlist},Flat", "ivf_pq": f"IVF{self.nlist},PQ{self.pq_m}x{self.pq_bits}np",
+                "hnsw": f"HNSW{self.hnsw_m},Flat"}[self.kind]
+
+
+def _faiss():
+    try:
+        import faiss
+    except ImportError:
+        raise ValueError("approximate indexes need the faiss package: pip install 'unipr3d-jax[faiss]' "
+                         "(faiss-cpu), or faiss-gpu") from None
+    return faiss
+
+
+class ApproximateIndex:
+    """A faiss index over database rows 0..N-1 and the settings it was built with."""
+
+    def __init__(self, index, settings: IndexSettings):
+        self.index, self.settings = index, settings
+
+    @classmethod
+    def build(cls, database, settings: IndexSettings, chunk_size: int = 65536) -> "ApproximateIndex":
+        """Trains the index on `train_size` evenly spaced rows (IVF kinds) and adds every row, chunk by chunk."""
+        faiss = _faiss()
+        count, dim = database.shape
+        problems = settings.problems(dim)
+        if settings.kind == "exact":
+            problems.append("kind: 'exact' needs no index (use retrieval.search)")
+        if problems:
+            raise ValueError("index settings: " + "; ".join(problems))
+        if settings.kind != "hnsw" and min(count, settings.train_size) < settings.nlist:
+            raise ValueError(f"index settings: nlist={settings.nlist} IVF cells need at least as many training rows; "
+                             f"the database has {count} (train_size {settings.train_size}): lower nlist")
+        index = faiss.index_factory(dim, settings.factory())
+        if settings.kind == "hnsw":
+            index.hnsw.efConstruction = settings.ef_construction
+        else:
+            sample = np.unique(np.linspace(0, count - 1, min(count, settings.train_size)).astype(np.int64))
+            index.train(np.ascontiguousarray(database[sample], np.float32))
+        for _, rows in read_chunks(database, chunk_size):
+            index.add(np.ascontiguousarray(rows, np.float32))
+        return cls(index, settings)
+
+    @property
+    def rows(self) -> int:
+        return int(self.index.ntotal)
+
+    def search(self, queries, k: int, nprobe: int | None = None, ef_search: int | None = None):
+        """(distances, indices), each (queries, k), nearest first, visiting `nprobe` cells (IVF) or keeping
+        `ef_search` candidates (HNSW); defaults from the settings. Refuses a result with fewer than k neighbours
+        for some query (IVF with few cells visited), which would otherwise hold -1s."""
+        faiss = _faiss()
+        if not isinstance(k, (int, np.integer)) or not 0 < k <= self.rows:
+            raise ValueError(f"k must be in 1..{self.rows} (the index's rows), got {k!r}")
+        queries = np.ascontiguousarray(queries, np.float32)
+        if queries.ndim != 2 or queries.shape[1] != self.index.d:
+            raise ValueError(f"query dimension {queries.shape[-1]} differs from the index's {self.index.d}")
+        if self.settings.kind == "hnsw":
+            self.index.hnsw.efSearch = max(ef_search or self.settings.ef_search, k)
+        else:
+            faiss.extract_index_ivf(self.index).nprobe = nprobe or self.settings.nprobe
+        distances, indices = self.index.search(queries, k)
+        short = int((indices < 0).any(axis=1).sum())
+        if short:
+            remedy = "raise ef_search" if self.settings.kind == "hnsw" else (
+                f"raise nprobe (it visited {nprobe or self.settings.nprobe} of {self.settings.nlist} cells) or lower "
+                "nlist")
+            raise ValueError(f"{self.settings.kind} index: {short} of {len(queries)} queries found fewer than k={k} "
+                             f"neighbours; {remedy}")
+        return distances, indices.astype(np.int64)
+
+    def bytes_per_row(self) -> float:
+        """Serialised index size per database row (codes, ids, graph links and the quantizers, shared)."""
+        return len(_faiss().serialize_index(self.index)) / max(self.rows, 1)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Writes the index and its build settings atomically (a partial file beside it, then renamed)."""
+        from safetensors.numpy import save_file
+
+        path = Path(path)
+        metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+                    "settings": json.dumps(dataclasses.asdict(self.settings)), "rows": str(self.rows)}
+        partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
+        save_file({"index": _faiss().serialize_index(self.index)}, str(partial), metadata=metadata)
+        os.replace(partial, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ApproximateIndex":
+        from safetensors import SafetensorError, safe_open
+
+        faiss, path = _faiss(), Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no index file there")
+        try:
+            with safe_open(str(path), framework="numpy") as f:
+                metadata = f.metadata() or {}
+                serialised = f.get_tensor("index") if "index" in f.keys() else None
+        except SafetensorError as error:
+            raise ValueError(f"{path}: not an approximate index file ({error})") from None
+        if metadata.get("format") != FORMAT or serialised is None:
+            raise ValueError(f"{path}: not an approximate index file (format {metadata.get('format')!r})")
+        if metadata.get("format_version") != str(FORMAT_VERSION):
+            raise ValueError(f"{path}: index format version {metadata.get('format_version')}, this version reads "
+                             f"{FORMAT_VERSION}")
+        return cls(faiss.deserialize_index(serialised), IndexSettings(**json.loads(metadata["settings"])))

@@ -1,0 +1,158 @@
+"""Compact descriptors: a PCA projection (optionally whitened, then L2-normalised) fitted on a sample of
+descriptors streamed chunk by chunk, and stored as a versioned safetensors file beside a model or an index.
+
+The sample's covariance is accumulated as count, mean and scatter (the sum of outer products of deviations from
+the mean), chunk by chunk, and chunks or processes are combined exactly (Chan, Golub and LeVeque's pairwise update),
+so a sample larger than memory fits and each chunk is centred on its own mean (no cancellation of a large mean in
+float32). Each chunk's scatter is one float32 matrix product on the default device at full precision, added into
+float64 on the host; the axes are the float64 eigenvectors of the covariance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unipr3d_jax.retrieval.store import read_chunks
+
+FORMAT = "unipr3d-projection"
+FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Projection:
+    """x -> (x - mean) @ components.T, divided by the square root of each axis's variance when `whiten`, then
+    L2-normalised when `normalize` (so squared L2 distances of projected descriptors lie in [0, 4] as the full
+    descriptor's do). `components` (dim, input_dim) are unit axes by decreasing variance `variances`."""
+
+    mean: np.ndarray
+    components: np.ndarray
+    variances: np.ndarray
+    whiten: bool
+    normalize: bool = True
+    samples: int = 0
+
+    @property
+    def dim(self) -> int:
+        return len(self.components)
+
+    @property
+    def input_dim(self) -> int:
+        return self.components.shape[1]
+
+    def __call__(self, descriptors) -> np.ndarray:
+        descriptors = np.asarray(descriptors, np.float32)
+        if descriptors.ndim != 2 or descriptors.shape[1] != self.input_dim:
+            raise ValueError(f"the projection takes (N, {self.input_dim}) descriptors, got {descriptors.shape}")
+        projected = (descriptors - self.mean.astype(np.float32)) @ self.components.T.astype(np.float32)
+        if self.whiten:
+            projected /= np.sqrt(self.variances).astype(np.float32)
+        if self.normalize:
+            projected /= np.maximum(np.linalg.norm(projected, axis=1, keepdims=True), np.float32(1e-12))
+        return projected
+
+
+class Moments:
+    """Count, mean (float64) and scatter (float64, dim x dim) of the rows added so far."""
+
+    def __init__(self, dim: int):
+        self.count, self.mean, self.scatter = 0, np.zeros(dim), np.zeros((dim, dim))
+
+    def add(self, rows) -> "Moments":
+        rows = np.asarray(rows)
+        if rows.ndim != 2 or rows.shape[1] != len(self.mean):
+            raise ValueError(f"moments of {len(self.mean)}-dimensional rows, got {rows.shape}")
+        if not np.isfinite(rows).all():
+            raise ValueError("a projection cannot be fitted on rows holding NaN or infinite values")
+        chunk = Moments(len(self.mean))
+        chunk.count, chunk.mean = len(rows), rows.mean(axis=0, dtype=np.float64)
+        chunk.scatter = np.asarray(_scatter(jnp.asarray((rows - chunk.mean).astype(np.float32))), np.float64)
+        return self.merge(chunk)
+
+    def merge(self, other: "Moments") -> "Moments":
+        """Adds another set's moments (a chunk, or another process's rows)."""
+        total = self.count + other.count
+        if other.count:
+            delta = other.mean - self.mean
+            self.scatter += other.scatter + np.outer(delta, delta) * (self.count * other.count / total)
+            self.mean += delta * (other.count / total)
+            self.count = total
+        return self
+
+
+@jax.jit
+def _scatter(centred):
+    return jnp.matmul(centred.T, centred, precision=jax.lax.Precision.HIGHEST)
+
+
+def moments_of(descriptors, chunk_size: int = 4096) -> Moments:
+    """The moments of an (N, D) array-like (a memory-mapped store is read chunk by chunk)."""
+    moments = Moments(np.shape(descriptors)[1])
+    for _, rows in read_chunks(descriptors, chunk_size):
+        moments.add(rows)
+    return moments
+
+
+def fit_projection(moments: Moments, dim: int, whiten: bool = False, normalize: bool = True) -> Projection:
+    """The PCA projection onto the `dim` axes of largest variance of the sample these moments describe."""
+    input_dim = len(moments.mean)
+    if not isinstance(dim, (int, np.integer)) or not 0 < dim <= input_dim:
+        raise ValueError(f"projection dimension must be in 1..{input_dim} (the descriptor's), got {dim!r}")
+    if moments.count <= dim:
+        raise ValueError(f"a {dim}-dimensional projection needs more than {dim} sample descriptors (a sample of "
+                         f"{moments.count} spans at most {max(moments.count - 1, 0)} dimensions)")
+    variances, axes = np.linalg.eigh(moments.scatter / (moments.count - 1))
+    order = np.argsort(variances)[::-1][:dim]
+    variances, axes = variances[order], axes[:, order].T
+    if whiten and variances[-1] <= 1e-12 * variances[0]:
+        raise ValueError(f"the sample has no variance along {int((variances <= 1e-12 * variances[0]).sum())} of "
+                         f"the {dim} axes; whitening would divide by zero (choose a smaller dimension)")
+    # One sign per axis, independent of the eigensolver: its largest coefficient is positive.
+    axes *= np.sign(axes[np.arange(dim), np.abs(axes).argmax(axis=1)])[:, None]
+    return Projection(moments.mean.astype(np.float32), axes.astype(np.float32), variances, whiten, normalize,
+                      moments.count)
+
+
+def save_projection(projection: Projection, path: str | os.PathLike) -> None:
+    """Writes the projection atomically (a partial file beside it, then renamed)."""
+    from safetensors.numpy import save_file
+
+    path = Path(path)
+    metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+                "settings": json.dumps({"whiten": projection.whiten, "normalize": projection.normalize,
+                                        "samples": projection.samples})}
+    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
+    save_file({"mean": projection.mean, "components": projection.components,
+               "variances": np.asarray(projection.variances, np.float64)}, str(partial), metadata=metadata)
+    os.replace(partial, path)
+
+
+def load_projection(path: str | os.PathLike) -> Projection:
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no projection file there")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            metadata = f.metadata() or {}
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
+    except SafetensorError as error:
+        raise ValueError(f"{path}: not a projection file ({error})") from None
+    if metadata.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a projection file (format {metadata.get('format')!r}, expected {FORMAT!r})")
+    if metadata.get("format_version") != str(FORMAT_VERSION):
+        raise ValueError(f"{path}: projection format version {metadata.get('format_version')}, this version reads "
+                         f"{FORMAT_VERSION}")
+    missing = {"mean", "components", "variances"} - set(tensors)
+    if missing:
+        raise ValueError(f"{path}: projection lacks {sorted(missing)}")
+    settings = json.loads(metadata["settings"])
+    return Projection(tensors["mean"], tensors["components"], tensors["variances"], bool(settings["whiten"]),
+                      bool(settings["normalize"]), int(settings["samples"]))
