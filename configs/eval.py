@@ -3,8 +3,12 @@
 The part after the colon lists the datasets (names in unipr3d_jax.data.registry.DATASETS).
 """
 
+import dataclasses
+
 from ml_collections import config_dict
 
+from unipr3d_jax.retrieval.approximate import IndexSettings
+from unipr3d_jax.retrieval.projection import ProjectionSettings
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 
 
@@ -37,9 +41,14 @@ def get_config(datasets: str = "msls_val"):
     config.store_dtype = "float32"  # database descriptors on disk: float32 or float16
     config.search_mode = "stream"  # or "resident": the database held split over the devices (must fit them)
     config.search_backend = "auto"  # stream mode: "jax", "faiss", or "auto" (faiss on CPU when installed)
+    # Compact descriptors and approximate search (docs/evaluation.md). Published numbers use neither: exact search
+    # over full descriptors.
+    config.projection = config_dict.ConfigDict(dataclasses.asdict(ProjectionSettings()))  # dim=0: full descriptors
+    config.index = config_dict.ConfigDict(dataclasses.asdict(IndexSettings()))  # kind="exact": no index
     # Images of the first N queries with their top max(ks) matches, green where correct, red where wrong
     config.save_predictions = 0
     config.save_only_wrong = False  # only queries whose first match is wrong
-    # Several hosts, as in training: every process describes its share, process 0 searches and writes.
+    # Several hosts, as in training: every process describes its share and keeps its database rows, every process
+    # searches its own rows, and process 0 merges the lists and writes the results.
     config.distributed = config_dict.ConfigDict(dict(DISTRIBUTED_DEFAULTS))
     return config

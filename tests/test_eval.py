@@ -118,6 +118,65 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
                              np.load(tmp_path / "out" / "folders_predictions.npz")["predictions"])
 
 
+@pytest.mark.slow
+def test_eval_with_a_pca_projection_and_an_ivf_pq_index(tmp_path, fixtures_dir):
+    """The projection is fitted on the database (numpy's PCA of the stored descriptors to 1e-5, up to sign), the
+    index is built over the projected database and saved, and the recall is that of its neighbours."""
+    from unipr3d_jax.retrieval.approximate import ApproximateIndex
+    from unipr3d_jax.retrieval.projection import load_projection
+
+    size = (42, 56)
+    checkpoint = tmp_path / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
+    write_vg(tmp_path / "data" / "tokyo247", database=40, queries=6, spacing=8.0, size_hw=size)
+    out = tmp_path / "out"
+    command = [sys.executable, "eval.py", "--config", "configs/eval.py:tokyo247", f"--config.checkpoint={checkpoint}",
+               f"--config.data_root={tmp_path / 'data'}", f"--config.workdir={out}", f"--config.image_size={size}",
+               "--config.batch_size=8", "--config.top_k=10", "--config.projection.dim=16",
+               "--config.projection.whiten=True", "--config.index.kind=ivf_pq", "--config.index.nlist=4",
+               "--config.index.pq_m=4", "--config.index.pq_bits=4", "--config.index.nprobe=4"]
+    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
+    assert finished.returncode == 0, finished.stderr[-3000:]
+    stored = json.loads((out / "results.json").read_text())["tokyo247"]
+    assert (stored["full_dim"], stored["descriptor_dim"], stored["search_backend"]) == (352, 16, "ivf_pq")
+    assert stored["projection_whitened"] and stored["projection_samples"] == 40
+
+    full = np.load(out / "tokyo247_database.npy")
+    projection = load_projection(out / "tokyo247_projection.safetensors")
+    centred = full.astype(np.float64) - full.astype(np.float64).mean(axis=0)
+    _, singular, axes = np.linalg.svd(centred, full_matrices=False)
+    reference = centred @ axes[:16].T / (singular[:16] / np.sqrt(len(full) - 1))
+    reference /= np.linalg.norm(reference, axis=1, keepdims=True)
+    projected = np.load(out / "tokyo247_database_projected.npy")
+    signs = np.sign((projected * reference).sum(axis=0))
+    np.testing.assert_allclose(projected * signs, reference, rtol=1e-5, atol=1e-5 * np.abs(reference).max())
+
+    index = ApproximateIndex.load(out / "tokyo247_index.safetensors")
+    assert index.settings.kind == "ivf_pq" and index.rows == 40
+    saved = np.load(out / "tokyo247_predictions.npz")
+    queries = projection(np.load(out / "tokyo247_queries.npy"))
+    distances, predictions = index.search(queries, 10)
+    np.testing.assert_array_equal(predictions, saved["predictions"])  # the same index searched by the same code
+    np.testing.assert_allclose(distances, saved["distances"], rtol=1e-6)  # this process's projection of the queries
+    places = tokyo247(tmp_path / "data" / "tokyo247")
+    assert {k: stored[f"R@{k}"] for k in (1, 5, 10)} == pytest.approx(_recall(predictions, places.positives,
+                                                                               (1, 5, 10)), abs=1e-9)
+
+    # The fitted projection applied as descriptors come out: the stores hold 16 values a row; exact search.
+    compact = tmp_path / "compact"
+    command = [c for c in command if not c.startswith(("--config.projection", "--config.index", "--config.workdir"))]
+    finished = subprocess.run(command + [f"--config.workdir={compact}",
+                                         f"--config.projection.file={out / 'tokyo247_projection.safetensors'}"],
+                              cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
+    assert finished.returncode == 0, finished.stderr[-3000:]
+    stored = json.loads((compact / "results.json").read_text())["tokyo247"]
+    assert (stored["descriptor_dim"], stored["search_backend"]) == (16, "faiss")
+    database = np.load(compact / "tokyo247_database.npy")
+    np.testing.assert_allclose(database, projected, rtol=0, atol=FLOAT32_ATOL)
+    _check_against_brute_force(compact, "tokyo247", stored, database, np.load(compact / "tokyo247_queries.npy"),
+                               places.positives, (1, 5, 10))
+
+
 def _check_prediction_images(folder, places, predictions):
     """Three images (the first three queries), each query and its 10 predictions, bordered by the ground truth."""
     from unipr3d_jax.data.decode import read_rgb

@@ -1,6 +1,7 @@
 """eval.py on two JAX processes (one CPU device each, connected through jax.distributed and gloo) gives the same
 descriptors (within float32 rounding: the programs differ), neighbours (up to ties) and recall as one process with two
-devices: on sequences of 5, so the frame cache runs with each process loading its share of every chunk."""
+devices: on sequences of 5, so the frame cache runs with each process loading its share of every chunk. Each process
+keeps and searches only the database rows it described, and resumes its own part."""
 
 import json
 import os
@@ -16,7 +17,10 @@ from numerics import FLOAT32_ATOL, assert_same_neighbours
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.msls import VAL_CITIES, msls_places
 from unipr3d_jax.data.synthetic import write_msls
-from unipr3d_jax.retrieval import recall_at_k
+from unipr3d_jax.retrieval import brute_force_search, recall_at_k
+from unipr3d_jax.retrieval.approximate import ApproximateIndex
+from unipr3d_jax.retrieval.projection import load_projection
+from unipr3d_jax.retrieval.sharded import owned_items
 
 pytestmark = pytest.mark.slow
 
@@ -64,17 +68,25 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     for result, s in zip(results, saved):
         assert [result[f"R@{k}"] for k in (1, 5)] == [100 * recall_at_k(s["predictions"], positives, (1, 5))[k]
                                                       for k in (1, 5)]
-    databases = [np.load(tmp_path / name / "msls_val_seq_database.npy") for name in ("two_processes", "one_process")]
-    np.testing.assert_allclose(*databases, rtol=0, atol=FLOAT32_ATOL)
-    assert not (tmp_path / "two_processes" / "results.json.partial").exists()
+    # Batches of 4 (3 rounded up to the two devices): process i described and kept rows 2i, 2i + 1 of each.
+    workdir, count = tmp_path / "two_processes", results[0]["num_database"]
+    assert not (workdir / "msls_val_seq_database.npy").exists()
+    parts = [workdir / f"msls_val_seq_database.process-{i}-of-2.npy" for i in range(2)]
+    kept = [owned_items(count, 4, slice(2 * i, 2 * i + 2)) for i in range(2)]
+    shards = [np.load(part) for part in parts]
+    assert [len(s) for s in shards] == [len(k) for k in kept] and sum(map(len, kept)) == count
+    assert all(len(k) < count for k in kept)  # neither process holds the whole database
+    whole = np.load(tmp_path / "one_process" / "msls_val_seq_database.npy")
+    for rows, items in zip(shards, kept):
+        np.testing.assert_allclose(rows, whole[items], rtol=0, atol=FLOAT32_ATOL)
+    assert not (workdir / "results.json.partial").exists()
 
-    # Both processes resume from the batch process 0 recorded: as if killed after the first database batch.
-    workdir = tmp_path / "two_processes"
-    record = workdir / "msls_val_seq_database.npy.progress.json"
-    assert json.loads(record.read_text())["done"] == results[0]["num_database"]
-    record.write_text(json.dumps(dict(json.loads(record.read_text()), done=3)))
-    store = np.load(workdir / "msls_val_seq_database.npy", mmap_mode="r+")
-    store[3:] = 0  # what the killed run had not written
+    # As if killed while process 1 had recorded one database batch and process 0 all: both resume from the least.
+    record = parts[1].with_name(parts[1].name + ".progress.json")
+    assert json.loads(record.read_text())["done"] == count
+    record.write_text(json.dumps(dict(json.loads(record.read_text()), done=4)))
+    store = np.load(parts[1], mmap_mode="r+")
+    store[2:] = 0  # what the killed run had not written
     store.flush()
     del store
     address = f"localhost:{free_port()}"
@@ -86,8 +98,35 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     outputs = [h.communicate(timeout=600) for h in hosts]
     assert all(h.returncode == 0 for h in hosts), "\n\n".join(e[-2500:] for _, e in outputs)
     resumed = json.loads((workdir / "results.json").read_text())["msls_val_seq"]
-    assert resumed["resumed_items"] == 3 + results[0]["num_queries"]
-    assert resumed["described_items"] == results[0]["num_database"] - 3
-    np.testing.assert_array_equal(np.load(workdir / "msls_val_seq_database.npy"), databases[0])  # same program
+    assert resumed["resumed_items"] == 4 + results[0]["num_queries"]
+    assert resumed["described_items"] == count - 4
+    for part, rows in zip(parts, shards):
+        np.testing.assert_array_equal(np.load(part), rows)  # the same program
     with np.load(workdir / "msls_val_seq_predictions.npz") as again:
         np.testing.assert_array_equal(again["predictions"], saved[0]["predictions"])
+
+    # Search-time settings reuse the stores: PCA fitted on process 0's part, an IVF-Flat index over each process's
+    # projected rows (every cell visited, so exact), the lists merged.
+    address = f"localhost:{free_port()}"
+    hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", workdir, "--config.distributed.enabled=True",
+                                    f"--config.distributed.coordinator_address={address}",
+                                    "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}",
+                                    "--config.projection.dim=4", "--config.index.kind=ivf_flat",
+                                    "--config.index.nlist=2", "--config.index.nprobe=2"),
+                              cwd=REPO, env=one_device_each, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outputs = [h.communicate(timeout=600) for h in hosts]
+    assert all(h.returncode == 0 for h in hosts), "\n\n".join(e[-2500:] for _, e in outputs)
+    compact = json.loads((workdir / "results.json").read_text())["msls_val_seq"]
+    assert compact["described_items"] == 0 and compact["descriptor_dim"] == 4
+    assert compact["projection_samples"] == len(kept[0])  # process 0's part of the database
+    projection = load_projection(workdir / "msls_val_seq_projection.safetensors")
+    for i, items in enumerate(kept):
+        assert ApproximateIndex.load(workdir / f"msls_val_seq_index.process-{i}-of-2.safetensors").rows == len(items)
+    database = np.zeros((count, 4), np.float32)
+    for rows, items in zip(shards, kept):
+        database[items] = projection(rows)
+    with np.load(workdir / "msls_val_seq_predictions.npz") as found:
+        assert_same_neighbours((found["distances"], found["predictions"]),
+                               brute_force_search(projection(np.load(workdir / "msls_val_seq_queries.npy")), database,
+                                                  found["predictions"].shape[1]), rtol=1e-5)

@@ -74,6 +74,48 @@ def test_build_append_query(setup, capsys):
 
 
 @pytest.mark.slow
+def test_a_compact_index_keeps_its_projection_on_append_and_is_searched_through_its_hnsw_graph(setup, capsys):
+    """PCA fitted on the first build's descriptors (4 of 352 dimensions, whitened), applied to the appended and
+    the query images as they are described; the HNSW graph is rebuilt over every item on each build."""
+    from unipr3d_jax import load_unipr3d
+    from unipr3d_jax.place_index import describe, list_frames, make_items
+    from unipr3d_jax.retrieval import brute_force_search
+    from unipr3d_jax.retrieval.projection import fit_projection, load_projection, moments_of
+
+    root, index = setup, setup / "compact"
+    common = ["--index", str(index), "--checkpoint", str(root / "model"), "--image-size", SIZE]
+    assert main(["build", "--images", str(root / "walk1"), *common, "--projection-dim", "4", "--whiten",
+                 "--index-kind", "hnsw", "--hnsw-m", "8"]) == 0
+    meta, first = read_index(index)
+    assert first.shape == (6, 4) and meta["approximate"] == "approximate-0.safetensors"
+    projection = load_projection(index / meta["projection"])
+    assert projection.samples == 6 and projection.whiten
+    model, variables = load_unipr3d(root / "model")
+
+    def full(folder):
+        return describe(model, variables, make_items(list_frames(root / folder, root / "unused"), 1), (70, 112), 8)[0]
+
+    walk1 = full("walk1")
+    refitted = fit_projection(moments_of(walk1), 4, whiten=True)
+    signs = np.sign((refitted(walk1) * first).sum(axis=0))
+    np.testing.assert_allclose(first, refitted(walk1) * signs, rtol=0, atol=1e-5)
+
+    assert main(["build", "--images", str(root / "walk2"), *common]) == 0  # the projection and the index kind kept
+    meta, both = read_index(index)
+    assert both.shape == (10, 4) and meta["approximate"] == "approximate-1.safetensors"
+    assert not (index / "approximate-0.safetensors").exists()
+    np.testing.assert_array_equal(both[:6], first)
+    np.testing.assert_allclose(both[6:], projection(full("walk2")), rtol=0, atol=1e-5)
+    assert main(["build", "--images", str(root / "walk2"), *common, "--projection-dim", "3"]) == 1
+    assert "keeps the projection of its first build" in capsys.readouterr().err
+
+    assert main(["query", "--index", str(index), "--images", str(root / "new"), "--top-k", "3"]) == 0
+    listed = [line.split()[1] for line in capsys.readouterr().out.splitlines() if line.startswith("  ")]
+    _, expected = brute_force_search(projection(full("new")), both, 3)  # a 10-node graph is searched whole
+    assert listed == [meta["entries"][j]["item"][0] for j in expected.ravel()]
+
+
+@pytest.mark.slow
 def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir):
     root = setup
     index = root / "index_seq"

@@ -10,7 +10,8 @@ The `--config` file defaults to the recipe `eval` (configs/eval.py, shipped in t
 can be named instead of a path, e.g. `--config eval:nordland`.
 
 Every device describes the items; with --config.distributed.enabled=True (on every host, as for train.py) every
-process encodes its share and process 0 searches and writes the results.
+process encodes its share and keeps its own database rows, searches them, and process 0 merges the lists and writes
+the results.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.data import vg_format
 from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
 from unipr3d_jax.evaluation import (
-    SEARCH_MODES,
     evaluate_places,
     format_table,
     save_results,
@@ -38,7 +38,10 @@ from unipr3d_jax.evaluation import (
     write_prediction_images,
 )
 from unipr3d_jax.inference import Describer
-from unipr3d_jax.retrieval import SEARCH_BACKENDS, STORE_DTYPES
+from unipr3d_jax.retrieval import STORE_DTYPES
+from unipr3d_jax.retrieval.approximate import IndexSettings
+from unipr3d_jax.retrieval.projection import ProjectionSettings, load_projection
+from unipr3d_jax.retrieval.searcher import SearchSettings
 from unipr3d_jax.sharding import initialize_distributed
 
 OWN_FOLDERS = "folders"  # datasets=folders: config.database_folder and config.queries_folder
@@ -74,8 +77,10 @@ def _describer(config):
 
     model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
                                     compute_dtype=config.compute_dtype or None)
+    # A fitted projection file is applied as the descriptors come out: the stores hold compact descriptors.
+    projection = load_projection(config.projection.file) if config.projection.file else None
     return Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
-                     stall_timeout=config.stall_timeout)
+                     stall_timeout=config.stall_timeout, projection=projection)
 
 
 def _resume_settings(config, name: str, length: int, describer) -> dict:
@@ -83,7 +88,14 @@ def _resume_settings(config, name: str, length: int, describer) -> dict:
     match."""
     return {"checkpoint": str(config.checkpoint), "stored_lora": config.stored_lora,
             "compute_dtype": config.compute_dtype, "image_size": list(config.image_size), "dataset": name,
-            "sequence_length": length, "batch_size": describer.batch_size}
+            "sequence_length": length, "batch_size": describer.batch_size,
+            "projection_file": str(config.projection.file)}
+
+
+def search_settings(config) -> tuple[SearchSettings, ProjectionSettings]:
+    return (SearchSettings(config.search_mode, config.search_backend, config.chunk_size,
+                           IndexSettings(**config.index.to_dict())),
+            ProjectionSettings(**config.projection.to_dict()))
 
 
 def run(config) -> dict:
@@ -102,18 +114,19 @@ def run(config) -> dict:
     else:
         describer = _describer(config)
     ks, top_k = tuple(config.ks), max(config.top_k, *config.ks)
+    search, projection = search_settings(config)
     results, not_drawn = {}, []
     for result_name, name, length in runs:
         start = time.perf_counter()
         places = _places(config, name, length)
         if config.descriptors:
-            outcome = score(places, precomputed["database"], precomputed["queries"], ks, top_k, config.chunk_size,
-                            config.search_mode, config.search_backend)
+            outcome = score(places, precomputed["database"], precomputed["queries"], ks, top_k, search, projection,
+                            workdir / result_name)
         else:
-            outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k, workdir / result_name,
-                                      np.dtype(config.store_dtype), config.chunk_size, config.search_mode,
-                                      config.search_backend, _resume_settings(config, name, length, describer),
-                                      config.resume)
+            outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k, search,
+                                      ProjectionSettings() if config.projection.file else projection,
+                                      workdir / result_name, np.dtype(config.store_dtype),
+                                      _resume_settings(config, name, length, describer), config.resume)
         if not lead:
             continue
         np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
@@ -121,6 +134,8 @@ def run(config) -> dict:
         if name == "msls_challenge":
             write_challenge_submission(workdir / "msls_challenge_submission.txt", places, outcome["predictions"])
         results[result_name] = dict(outcome["metrics"], seconds=time.perf_counter() - start)
+        if config.projection.file:
+            results[result_name]["projection_file"] = str(config.projection.file)
         save_results(workdir, results)  # after every dataset, so a long run keeps what it has
         if config.save_predictions:  # pictures of the results: a failure here loses none of them
             try:
@@ -142,7 +157,7 @@ def check_config(config) -> None:
     problems = []
     if not config.ks or any(not isinstance(k, int) or k < 1 for k in config.ks):
         problems.append(f"config.ks: must be positive integers, got {tuple(config.ks)}")
-    for key in ("top_k", "batch_size", "chunk_size", "sequence_length"):
+    for key in ("top_k", "batch_size", "sequence_length"):
         if not isinstance(config[key], int) or config[key] < 1:
             problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
     if isinstance(config.stall_timeout, bool) or not isinstance(config.stall_timeout, (int, float)) or not (
@@ -153,8 +168,6 @@ def check_config(config) -> None:
                         f"{config.save_predictions!r}")
     if config.save_only_wrong and not config.save_predictions:
         problems.append("config.save_only_wrong: set config.save_predictions to how many queries to draw")
-    if config.search_backend not in SEARCH_BACKENDS:
-        problems.append(f"config.search_backend: must be one of {SEARCH_BACKENDS}, got {config.search_backend!r}")
     if OWN_FOLDERS in _dataset_names(config):
         for key in ("database_folder", "queries_folder"):
             if not config[key]:
@@ -166,8 +179,11 @@ def check_config(config) -> None:
                         f"{config.store_dtype!r}")
     if not isinstance(config.resume, bool):
         problems.append(f"config.resume: must be True or False, got {config.resume!r}")
-    if config.search_mode not in SEARCH_MODES:
-        problems.append(f"config.search_mode: must be one of {SEARCH_MODES}, got {config.search_mode!r}")
+    try:
+        search, projection = search_settings(config)
+        problems += [f"config.{problem}" for problem in search.problems() + projection.problems()]
+    except TypeError as error:  # a key that the index or projection settings do not have
+        problems.append(f"config.index / config.projection: {error}")
     if problems:
         raise ValueError("; ".join(problems))
 

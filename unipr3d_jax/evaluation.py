@@ -5,6 +5,7 @@ Evaluation sets are named in `unipr3d_jax.data.registry`; descriptors come from 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -16,22 +17,24 @@ from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.pass_progress import PassProgress
-from unipr3d_jax.retrieval import exact, recall_at_k
+from unipr3d_jax.retrieval import recall_at_k
+from unipr3d_jax.retrieval.projection import Projection, ProjectionSettings, project_rows, save_projection
+from unipr3d_jax.retrieval.searcher import SearchSettings
+from unipr3d_jax.retrieval.sharded import DatabaseShard, check_finite_shard, search_shards, shard_store_path, together
 from unipr3d_jax.match_grids import write_match_grid
 
 
-SEARCH_MODES = ("stream", "resident")
-
-
 def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 10), top_k: int | None = None,
-                    store_prefix: Path | None = None, store_dtype=np.float32, chunk_size: int = 65536,
-                    search_mode: str = "stream", search_backend: str = "auto",
-                    resume_settings: dict | None = None, resume: bool = True) -> dict | None:
-    """Database pass, query pass, search and Recall@k of one evaluation set. Every process takes part in the
-    passes; process 0 searches and returns the outcome of `score` (the others None). `store_prefix`: the
-    descriptors go to the memory-mapped files `<prefix>_database.npy` (in `store_dtype`) and `<prefix>_queries.npy`
-    (float32) instead of host memory; with `resume_settings` too, each pass records its progress beside its file
-    and continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over).
+                    search: SearchSettings = SearchSettings(), projection: ProjectionSettings = ProjectionSettings(),
+                    store_prefix: Path | None = None, store_dtype=np.float32, resume_settings: dict | None = None,
+                    resume: bool = True) -> dict | None:
+    """Database pass, query pass, search and Recall@k of one evaluation set; process 0 returns the outcome of
+    `score` (the others None). Every process takes part in the passes. `store_prefix`: the descriptors go to the
+    memory-mapped files `<prefix>_database.npy` (in `store_dtype`) and `<prefix>_queries.npy` (float32) instead of
+    host memory, and with several processes each keeps the database rows it described in its own file
+    (`<prefix>_database.process-<i>-of-<n>.npy`) and searches them (`retrieval.sharded`); without, process 0
+    searches the gathered database. With `resume_settings` too, each pass records its progress beside its files and
+    continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over).
     Every image is checked to exist first, so a missing one fails before minutes of describing."""
     _check_not_empty(places)
     places.check_files()
@@ -42,17 +45,29 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
         progress = None if path is None or resume_settings is None else PassProgress(
             path, dict(resume_settings, pass_name=name, store_dtype=np.dtype(dtype).name), resume)
         descriptors[name] = describer(items, load, desc=f"{places.name} {name}", store_path=path, store_dtype=dtype,
-                                      progress=progress)
+                                      progress=progress, split_store=path is not None and name == "database")
         passes[name] = describer.stats
+    database, queries = descriptors["database"], descriptors["queries"]
+    if isinstance(database, DatabaseShard) and database.split:
+        queries = _from_process_zero(queries, (len(places.queries), database.dim))
+    elif jax.process_index() != 0:
+        return None
+    outcome = score(places, database, queries, ks, top_k, search, projection, store_prefix)
     if jax.process_index() != 0:
         return None
-    outcome = score(places, descriptors["database"], descriptors["queries"], ks, top_k, chunk_size, search_mode,
-                    search_backend)
     outcome["metrics"].update(describe_seconds=sum(p["seconds"] for p in passes.values()),
                               dino_frames=sum(p["dino_frames"] for p in passes.values()),
                               resumed_items=sum(p["resumed"] for p in passes.values()),
                               described_items=sum(p["described"] for p in passes.values()))
     return outcome
+
+
+def _from_process_zero(rows: np.ndarray | None, shape, dtype=np.float32) -> np.ndarray:
+    """Process 0's `rows` on every process (the others pass None)."""
+    from jax.experimental import multihost_utils
+
+    local = np.asarray(rows, dtype) if jax.process_index() == 0 else np.zeros(shape, dtype)
+    return np.asarray(multihost_utils.broadcast_one_to_all(local))
 
 
 def _check_not_empty(places: PlaceSet) -> None:
@@ -61,38 +76,71 @@ def _check_not_empty(places: PlaceSet) -> None:
                            f"{len(places.queries)} query items; an evaluation needs both (is the folder complete?)")
 
 
-def score(places: PlaceSet, database: np.ndarray, queries: np.ndarray, ks=(1, 5, 10), top_k: int | None = None,
-          chunk_size: int = 65536, search_mode: str = "stream", search_backend: str = "auto") -> dict:
+def score(places: PlaceSet, database: np.ndarray | DatabaseShard, queries: np.ndarray, ks=(1, 5, 10),
+          top_k: int | None = None, search: SearchSettings = SearchSettings(),
+          projection: ProjectionSettings = ProjectionSettings(), prefix: Path | None = None) -> dict:
     """Search and Recall@k (as percentages) of given descriptors; returns the metrics with the predictions and
-    distances. `search_mode`: "stream" reads the database chunk by chunk (any size) with `search_backend`
-    (`retrieval.search_backend`), "resident" holds it split over this process's devices (it must fit their memory
-    together; JAX only)."""
+    distances. `database`: all its descriptors, or this process's split part (then every process calls this with
+    the same queries). With `projection` enabled, database and queries are projected first. `prefix`: where the
+    fitted projection (`<prefix>_projection.safetensors`), the projected database and an approximate index
+    (`<prefix>_index.safetensors`; with several processes one per process) are saved."""
     _check_not_empty(places)
-    if len(database) != len(places.database) or len(queries) != len(places.queries):
-        raise ValueError(f"{places.name}: descriptors for {len(database)} database and {len(queries)} query items, "
+    shard = database if isinstance(database, DatabaseShard) else DatabaseShard.whole(database)
+    if shard.total != len(places.database) or len(queries) != len(places.queries):
+        raise ValueError(f"{places.name}: descriptors for {shard.total} database and {len(queries)} query items, "
                          f"but the set has {len(places.database)} and {len(places.queries)}")
-    if search_mode not in SEARCH_MODES:
-        raise ValueError(f"search_mode must be one of {SEARCH_MODES}, got {search_mode!r}")
-    backend = exact.search_backend(search_backend) if search_mode == "stream" else "jax"
-    if search_mode == "resident" and search_backend == "faiss":
-        raise ValueError("search_mode 'resident' searches with JAX; the faiss backend streams (search_mode 'stream')")
+    search.check()
+    problems = projection.problems()
+    if problems:
+        raise ValueError("; ".join(problems))
     if not ks or any(not isinstance(k, (int, np.integer)) or k < 1 for k in ks):
         raise ValueError(f"ks must be positive integers, got {tuple(ks)}")
     top_k = top_k or max(ks)
-    exact.check_finite_rows(database, f"{places.name} database", chunk_size)
-    exact.check_finite_rows(queries, f"{places.name} queries", chunk_size)
+    check_finite_shard(shard, f"{places.name} database", search.chunk_size)
+    check_finite_shard(DatabaseShard.whole(queries), f"{places.name} queries", search.chunk_size)
     start = time.perf_counter()
-    if search_mode == "stream":
-        distances, predictions = exact.search(queries, database, top_k, chunk_size, backend=backend)
-    else:
-        distances, predictions = exact.resident_search(queries, database, top_k)
-    metrics = {"num_queries": len(queries), "num_database": len(database), "descriptor_dim": int(database.shape[1]),
-               "search_backend": backend}
+    metrics = {"num_queries": len(queries), "num_database": shard.total, "full_dim": shard.dim}
+    if projection.enabled:
+        fitted = _fitted_projection(projection, shard, prefix)
+        path = _part_path(prefix, "_database_projected.npy", shard)
+        shard = dataclasses.replace(shard, rows=together(lambda: project_rows(shard.rows, fitted, path,
+                                                                              search.chunk_size), shard.split))
+        queries = fitted(queries)
+        metrics.update(projection_whitened=fitted.whiten, projection_samples=fitted.samples)
+    distances, predictions = search_shards(queries, shard, top_k,
+                                           search.searcher(_part_path(prefix, "_index.safetensors", shard)))
+    metrics.update(descriptor_dim=shard.dim, search_backend=search.method())
     if places.positives is not None:
         recalls = recall_at_k(predictions, places.positives, ks)
         metrics.update({f"R@{k}": 100.0 * r for k, r in recalls.items()})
     metrics["search_seconds"] = time.perf_counter() - start
     return {"metrics": metrics, "predictions": predictions, "distances": distances}
+
+
+def _part_path(prefix: Path | None, suffix: str, shard: DatabaseShard) -> Path | None:
+    """`<prefix><suffix>`, or this process's own file of it when the database is split."""
+    if prefix is None:
+        return None
+    path = prefix.with_name(prefix.name + suffix)
+    return shard_store_path(path, jax.process_index(), jax.process_count()) if shard.split else path
+
+
+def _fitted_projection(settings: ProjectionSettings, shard: DatabaseShard, prefix: Path | None) -> Projection:
+    """The projection on every process: fitted (on the database, with a split database on process 0's part) or
+    read on process 0 and sent to the others; saved beside the stores by process 0."""
+    lead = jax.process_index() == 0
+    fitted = together(lambda: settings.projection(shard.rows) if lead or not shard.split else None, shard.split)
+    if shard.split:
+        shapes = _from_process_zero(np.array(fitted.components.shape if lead else (0, 0)), (2,), np.int32)
+        dim, input_dim = (int(n) for n in shapes)
+        arrays = [_from_process_zero(getattr(fitted, name) if lead else None, shape)
+                  for name, shape in (("mean", (input_dim,)), ("components", (dim, input_dim)), ("variances", (dim,)))]
+        flags = _from_process_zero(np.array([fitted.whiten, fitted.normalize, fitted.samples]) if lead else None, (3,),
+                                   np.int32)
+        fitted = Projection(*arrays, whiten=bool(flags[0]), normalize=bool(flags[1]), samples=int(flags[2]))
+    if lead and prefix is not None and not settings.file:
+        save_projection(fitted, prefix.with_name(prefix.name + "_projection.safetensors"))
+    return fitted
 
 
 def write_prediction_images(folder: Path, places: PlaceSet, predictions: np.ndarray, count: int,

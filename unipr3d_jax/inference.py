@@ -8,7 +8,8 @@ items of one pass have the same length. `Describer` turns items into descriptors
 - frames shared by several items (the overlapping windows of sequence datasets and videos) through DINOv2 once:
   their outputs wait in a frame cache on the devices and every window containing them reads them from there, so
   only the aggregator and the heads run per window;
-- the descriptors gathered to every process, or written by process 0 to a memory-mapped file as they come.
+- the descriptors gathered to every process, or written by process 0 to a memory-mapped file as they come, or
+  kept where they were described: each process writes its own rows to its own file (`retrieval.sharded`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from unipr3d_jax.backbone import encode_frames
 from unipr3d_jax.data.pipelines import to_iterator
 from unipr3d_jax.pass_progress import PassProgress, agreed_start
 from unipr3d_jax.retrieval import DescriptorStore
+from unipr3d_jax.retrieval.projection import Projection
+from unipr3d_jax.retrieval.sharded import DatabaseShard, owned_items, shard_store_path
 from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, process_rows, put_on_mesh,
                                   replicated)
 
@@ -161,13 +164,18 @@ class Describer:
     """Descriptors (N, D) of items with one model, on every device of `mesh` (default: all devices, data axis).
 
     `batch_size` items run at a time, rounded up to a multiple of the data axis. The variables are laid out on the
-    mesh (replicated, or split over its model axis). `stats` describes the last pass.
+    mesh (replicated, or split over its model axis). With `projection` (`retrieval.projection`), the descriptors
+    come out projected. `stats` describes the last pass.
     """
 
-    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0, stall_timeout: float = 0):
+    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0, stall_timeout: float = 0,
+                 projection: Projection | None = None):
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
-        self.model, self.workers, self.stall_timeout = model, workers, stall_timeout
+        if projection is not None and projection.input_dim != model.config.descriptor_dim:
+            raise ValueError(f"the projection takes {projection.input_dim}-dimensional descriptors; the model makes "
+                             f"{model.config.descriptor_dim}")
+        self.model, self.workers, self.stall_timeout, self.projection = model, workers, stall_timeout, projection
         self.mesh = make_mesh() if mesh is None else mesh
         data = data_axis_size(self.mesh)
         self.batch_size = -(-batch_size // data) * data
@@ -177,31 +185,46 @@ class Describer:
 
     def __call__(self, items: Sequence[Sequence[str]], load: FrameLoader, *, desc: str = "describe",
                  store_path: str | Path | None = None, store_dtype=np.float32, reuse_frames: bool | None = None,
-                 progress: PassProgress | None = None) -> np.ndarray | None:
+                 progress: PassProgress | None = None, split_store: bool = False) -> np.ndarray | DatabaseShard | None:
         """Descriptors of `items` in order. With `store_path` they go to a memory-mapped `.npy` file that process
         0 writes and returns (other processes return None); with `progress` too, the pass records each finished
-        batch and continues where an earlier run of it stopped. `reuse_frames` (default: whenever items share
-        frames) sends each frame through DINOv2 once."""
+        batch and continues where an earlier run of it stopped. With `split_store` too, every process writes only
+        the rows its devices described, to its own file (`sharded.shard_store_path`; one process: `store_path`),
+        and returns them as a `DatabaseShard`. `reuse_frames` (default: whenever items share frames) sends each
+        frame through DINOv2 once."""
         items, length = _checked(items, desc)
-        if progress is not None and store_path is None:
-            raise ValueError(f"{desc}: a resumable pass needs a store_path")
-        resumed = agreed_start(progress, len(items))
+        if (progress is not None or split_store) and store_path is None:
+            raise ValueError(f"{desc}: a resumable or split pass needs a store_path")
+        rows = process_rows(self.mesh, self.batch_size)
+        split = split_store and jax.process_count() > 1
+        if split:
+            store_path = shard_store_path(store_path, jax.process_index(), jax.process_count())
+            progress = None if progress is None else progress.at(store_path)
+        resumed = agreed_start(progress, len(items), each_process=split)
         remaining = items[resumed:]  # whole batches were recorded, so the batches stay those of a full pass
         reuse_frames = shares_frames(items) if reuse_frames is None else reuse_frames
         plan = [] if not remaining else plan_frame_cache(remaining, self.batch_size) if reuse_frames else (
             plan_batches(len(remaining), self.batch_size))
-        rows = process_rows(self.mesh, self.batch_size)
         batches = to_iterator(loaded_batches(plan, remaining, load, self.batch_size, rows), workers=self.workers,
                               stall_timeout=self.stall_timeout) if plan else iter(())
-        out = _Output(store_path, len(items), self.model.config.descriptor_dim, store_dtype, resumed)
+        kept = (owned_items(len(items), self.batch_size, rows if self._owns(rows) else slice(0, 0)) if split else
+                None)
+        out = _Output(store_path, len(items), self.descriptor_dim, store_dtype, resumed, kept)
         cache, start = None, time.perf_counter()
         with tqdm(total=len(items) * length, initial=resumed * length, desc=desc, unit="img",
                   disable=jax.process_index() != 0, leave=False) as bar:
             for batch, loaded in zip(plan, batches):
                 descriptors, cache = self._describe(batch, loaded, cache, length)
-                out.append(np.asarray(multihost_utils.process_allgather(descriptors, tiled=True))[:batch.count])
+                if split:  # this process's rows of the batch that are items
+                    local = multihost_utils.global_array_to_host_local_array(descriptors, self.mesh,
+                                                                              batch_sharding(self.mesh).spec)
+                    rows = np.asarray(local)[:len(kept[(kept >= resumed + batch.start)
+                                                       & (kept < resumed + batch.start + batch.count)])]
+                else:
+                    rows = np.asarray(multihost_utils.process_allgather(descriptors, tiled=True))[:batch.count]
+                out.append(rows if self.projection is None else self.projection(rows))
                 if progress is not None:
-                    out.record(progress)
+                    out.record(progress, resumed + batch.start + batch.count)
                 bar.update(batch.count * length)
         seconds = time.perf_counter() - start
         described = len(remaining)
@@ -211,6 +234,16 @@ class Describer:
                       "batch_size": self.batch_size, "seconds": seconds,
                       "images_per_second": described * length / seconds if described else 0.0}
         return out.result()
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.model.config.descriptor_dim if self.projection is None else self.projection.dim
+
+    def _owns(self, rows: slice) -> bool:
+        """Whether this process keeps the batch rows it holds: the first process holding them does (with a model
+        axis over processes, several hold the same rows)."""
+        held = multihost_utils.process_allgather(np.array([rows.start, rows.stop], np.int32))
+        return not any((held[p] == held[jax.process_index()]).all() for p in range(jax.process_index()))
 
     def _describe(self, batch: Batch, loaded: dict, cache, length: int):
         """(descriptors of the batch as a global array, the frame cache after it)."""
@@ -246,20 +279,26 @@ def _checked(items, desc: str) -> tuple[list[tuple[str, ...]], int]:
 
 class _Output:
     """Descriptor rows as they come: kept in host memory, or appended to a memory-mapped store by process 0 (after
-    the `resumed` rows an earlier run left there)."""
+    the `resumed` items an earlier run left there), or, with `kept` (the items this process keeps), appended to
+    this process's own store."""
 
-    def __init__(self, store_path, count: int, dim: int, dtype, resumed: int = 0):
-        self.in_memory = store_path is None
+    def __init__(self, store_path, count: int, dim: int, dtype, resumed: int = 0, kept: np.ndarray | None = None):
+        self.in_memory, self.kept = store_path is None, kept
         self.rows: list[np.ndarray] = []
-        lead = jax.process_index() == 0
-        self.store = DescriptorStore(store_path, count, dim, dtype, resumed) if store_path is not None and lead else (
-            None)
+        if store_path is not None and kept is not None:
+            self.store = DescriptorStore(store_path, len(kept), dim, dtype, int((kept < resumed).sum()))
+        elif store_path is not None and jax.process_index() == 0:
+            self.store = DescriptorStore(store_path, count, dim, dtype, resumed)
+        else:
+            self.store = None
+        self.count = count
 
-    def record(self, progress: PassProgress) -> None:
-        """Flushes the store and records how many rows it holds, so a kill after this loses nothing before."""
+    def record(self, progress: PassProgress, done: int) -> None:
+        """Flushes the store and records that it holds the pass's first `done` items, so a kill after this loses
+        nothing before."""
         if self.store is not None:
             self.store.flush()
-            progress.record(len(self.store.array), self.store.filled)
+            progress.record(self.count, done)
 
     def append(self, rows: np.ndarray) -> None:
         if self.store is not None:
@@ -267,7 +306,9 @@ class _Output:
         elif self.in_memory:
             self.rows.append(rows)
 
-    def result(self) -> np.ndarray | None:
+    def result(self) -> np.ndarray | DatabaseShard | None:
+        if self.kept is not None:
+            return DatabaseShard(self.store.close(), self.kept, self.count, split=True)
         if self.store is not None:
             return self.store.close()
         return np.concatenate(self.rows) if self.in_memory else None

@@ -29,6 +29,10 @@ class PassProgress:
         self.path = self.store.with_name(self.store.name + PROGRESS_SUFFIX)
         self.settings, self.resume = settings, resume
 
+    def at(self, store_path: str | os.PathLike) -> "PassProgress":
+        """The same pass's record for another store (a process's own part of a split store)."""
+        return PassProgress(store_path, self.settings, self.resume)
+
     def items_done(self, count: int) -> int:
         """How many of the pass's `count` items an earlier run left in the store: 0 without a record (or with
         `resume` off); a record of other settings is refused."""
@@ -50,9 +54,10 @@ class PassProgress:
         os.replace(partial, self.path)
 
 
-def agreed_start(progress: PassProgress | None, count: int) -> int:
-    """The first item to describe, as process 0 reads it from its record, on every process (-1 from process 0:
-    it refused to resume, and every process stops)."""
+def agreed_start(progress: PassProgress | None, count: int, each_process: bool = False) -> int:
+    """The first item to describe, the same on every process: as process 0 reads it from its record, or, with
+    `each_process` (every process keeps its own store and record), the least any process recorded. A refusal on
+    any process stops every process."""
     if progress is None:
         return 0
     if jax.process_count() == 1:
@@ -60,14 +65,19 @@ def agreed_start(progress: PassProgress | None, count: int) -> int:
     from jax.experimental import multihost_utils
 
     start, refusal = -1, None
-    if jax.process_index() == 0:
+    if each_process or jax.process_index() == 0:
         try:
             start = progress.items_done(count)
         except ResumeRefused as error:
             refusal = error
-    start = int(multihost_utils.broadcast_one_to_all(np.int64(start)))
+    if each_process:
+        starts = np.asarray(multihost_utils.process_allgather(np.int64(start))).ravel()
+        start = -1 if (starts < 0).any() else int(starts.min())
+    else:
+        start = int(multihost_utils.broadcast_one_to_all(np.int64(start)))
     if refusal is not None:
         raise refusal
     if start < 0:
-        raise ResumeRefused(f"config: process 0 refused to resume {progress.store} (its error names the settings)")
+        raise ResumeRefused(f"config: another process refused to resume its part of {progress.store} (its error "
+                            "names the settings)")
     return start

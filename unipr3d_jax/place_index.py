@@ -5,7 +5,10 @@
 
 An index holds the descriptors of its items (single images, or sliding windows of `--sequence-length` frames over an
 ordered folder or video, anchor frame first), the item paths, optional positions, and the identity of the model
-that made it; adding images to an index appends, and an index made by another model is refused.
+that made it; adding images to an index appends, and an index made by another model is refused. Its first build can
+make the descriptors compact (`--projection FILE`, or `--projection-dim N` fitted on the first build's images) and
+give it an approximate index (`--index-kind ivf_flat|ivf_pq|hnsw`, rebuilt over every item on each build); both
+stay with the index (docs/evaluation.md says what each costs in recall).
 """
 
 from __future__ import annotations
@@ -30,11 +33,15 @@ from unipr3d_jax.folder_lock import FolderLock
 from unipr3d_jax.match_grids import write_match_grid
 from unipr3d_jax.pass_progress import PassProgress, ResumeRefused
 from unipr3d_jax.retrieval import search
+from unipr3d_jax.retrieval.approximate import INDEX_KINDS, ApproximateIndex, IndexSettings
+from unipr3d_jax.retrieval.projection import (Projection, fit_projection, load_projection, moments_of,
+                                              save_projection)
 
 INDEX_FILE = "index.json"
 LEGACY_DESCRIPTORS = "descriptors.npy"  # indexes built before descriptors files were numbered
 BUILD_LOCK = "build.lock"  # held by the build running on the index
 PENDING_FILE = "pending.npy"  # a running or interrupted build's descriptors, with its progress record beside it
+PROJECTION_FILE = "projection.safetensors"  # the index's projection, when its descriptors are compact
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
 EARTH_RADIUS = 6371000.0
 
@@ -118,13 +125,13 @@ def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
 
 
 def describe(model, variables, items: list[list[str]], size_hw, batch_size: int,
-             progress: PassProgress | None = None) -> tuple[np.ndarray, dict]:
-    """(descriptors, the pass's stats) of the items `make_items` made, on every device; the frames that
-    overlapping windows share go through DINOv2 once (unipr3d_jax.inference). With `progress`, into its store,
-    continuing what an interrupted build of the same items left there."""
+             progress: PassProgress | None = None, projection: Projection | None = None) -> tuple[np.ndarray, dict]:
+    """(descriptors, the pass's stats) of the items `make_items` made, on every device, projected with
+    `projection`; the frames that overlapping windows share go through DINOv2 once (unipr3d_jax.inference). With
+    `progress`, into its store, continuing what an interrupted build of the same items left there."""
     from unipr3d_jax.inference import Describer
 
-    describer = Describer(model, variables, batch_size=batch_size)
+    describer = Describer(model, variables, batch_size=batch_size, projection=projection)
     descriptors = describer(items, LoadFrames(Path(), tuple(size_hw)), desc="describing",
                             store_path=None if progress is None else progress.store, progress=progress)
     return descriptors, describer.stats
@@ -156,15 +163,45 @@ def build(args) -> int:
         return _build(args)
 
 
+def _projection(index: Path, old: dict | None, args) -> tuple[Projection | None, int]:
+    """(the projection the build's descriptors come out with, or the dimension to fit one to on this build's
+    descriptors: 0 for full descriptors). An index keeps the projection of its first build."""
+    asked = args.projection or args.projection_dim
+    if old is not None:
+        if asked:
+            raise ValueError(f"{index}: an index keeps the projection of its first build; omit --projection and "
+                             "--projection-dim to append, or build a new index")
+        return (load_projection(index / old["projection"]) if old.get("projection") else None), 0
+    if args.projection and args.projection_dim:
+        raise ValueError("--projection: a fitted projection has its own dimension; give it or --projection-dim")
+    return (load_projection(args.projection) if args.projection else None), args.projection_dim
+
+
+def _approximate_settings(index: Path, old: dict | None, args) -> IndexSettings:
+    """The approximate index asked for (--index-kind and its parameters), or the one the index has."""
+    if args.index_kind is None:
+        if old is not None and old.get("approximate"):
+            return ApproximateIndex.load(index / old["approximate"]).settings
+        return IndexSettings()
+    settings = IndexSettings(kind=args.index_kind, nlist=args.nlist, pq_m=args.pq_m, pq_bits=args.pq_bits,
+                             hnsw_m=args.hnsw_m)
+    problems = settings.problems()
+    if problems:
+        raise ValueError("index settings: " + "; ".join(problems))
+    return settings
+
+
 def _build(args) -> int:
     from unipr3d_jax import load_unipr3d
 
     model, variables = load_unipr3d(args.checkpoint)
     index = Path(args.index)
-    identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
-                "descriptor_dim": model.config.descriptor_dim, "sequence_length": args.sequence_length,
-                "size": list(args.image_size)}
     old, old_descriptors = read_index(index) if (index / INDEX_FILE).is_file() else (None, None)
+    projection, fit_dim = _projection(index, old, args)
+    approximate = _approximate_settings(index, old, args)
+    identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
+                "descriptor_dim": fit_dim or (projection.dim if projection else model.config.descriptor_dim),
+                "sequence_length": args.sequence_length, "size": list(args.image_size)}
     if old is not None:
         clash = {k: (old["identity"][k], identity[k]) for k in ("model", "descriptor_dim", "sequence_length", "size")
                  if old["identity"][k] != identity[k]}
@@ -175,30 +212,47 @@ def _build(args) -> int:
     frames = list_frames(Path(args.images), index / "frames", args.video_stride)
     positions = positions_of(frames, args.positions)
     items = make_items(frames, args.sequence_length)
-    pending = _pending(index, identity, items)
-    descriptors, stats = describe(model, variables, items, args.image_size, args.batch_size, pending)
+    pending = _pending(index, dict(identity, projection_from=str(args.projection or "")), items)
+    descriptors, stats = describe(model, variables, items, args.image_size, args.batch_size, pending, projection)
+    if fit_dim:
+        projection = fit_projection(moments_of(descriptors), fit_dim, args.whiten)
+        descriptors = projection(descriptors)
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
     if old is not None:
         descriptors = np.concatenate([old_descriptors, descriptors])
         entries = old["entries"] + entries
-    write_index(index, identity, entries, descriptors, 0 if old is None else old.get("generation", 0) + 1)
+    write_index(index, identity, entries, descriptors, 0 if old is None else old.get("generation", 0) + 1,
+                projection, approximate)
     for part in (pending.path, pending.store):  # after the index names the descriptors: a kill before keeps them
         part.unlink()
     resumed = f", {stats['resumed']} of them described by an interrupted build" if stats["resumed"] else ""
-    print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors {descriptors.shape}")
+    searched = "" if approximate.kind == "exact" else f", {approximate.kind} index"
+    print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors {descriptors.shape}{searched}")
     return 0
 
 
-def write_index(index: Path, identity: dict, entries: list, descriptors: np.ndarray, generation: int) -> None:
-    """Writes the descriptors to a new numbered file, then index.json (naming it) by an atomic rename: a build
-    stopped at any point leaves the old index or the new one, never a mix. Older descriptors files go last."""
+def write_index(index: Path, identity: dict, entries: list, descriptors: np.ndarray, generation: int,
+                projection: Projection | None = None, approximate: IndexSettings = IndexSettings()) -> None:
+    """Writes the descriptors (and the projection, and an approximate index over them) to new files, then
+    index.json (naming them) by an atomic rename: a build stopped at any point leaves the old index or the new one,
+    never a mix. Older descriptors and index files go last."""
     index.mkdir(parents=True, exist_ok=True)
     name = f"descriptors-{generation}.npy"
-    _atomic_write(index / name, lambda f: np.save(f, descriptors.astype(np.float32)))
-    meta = {"identity": identity, "entries": entries, "descriptors": name, "generation": generation}
+    descriptors = descriptors.astype(np.float32)
+    _atomic_write(index / name, lambda f: np.save(f, descriptors))
+    meta = {"identity": identity, "entries": entries, "descriptors": name, "generation": generation,
+            "projection": None, "approximate": None}
+    if projection is not None:  # the first build's, or the same again on an append
+        save_projection(projection, index / PROJECTION_FILE)
+        meta["projection"] = PROJECTION_FILE
+    if approximate.kind != "exact":
+        meta["approximate"] = f"approximate-{generation}.safetensors"
+        ApproximateIndex.build(descriptors, approximate).save(index / meta["approximate"])
     _atomic_write(index / INDEX_FILE, lambda f: f.write(json.dumps(meta).encode()))
-    for stale in [*index.glob("descriptors-*.npy"), index / LEGACY_DESCRIPTORS]:
-        if stale.name != name and stale.exists():
+    kept = {name, meta["approximate"]}
+    for stale in [*index.glob("descriptors-*.npy"), *index.glob("approximate-*.safetensors"),
+                  index / LEGACY_DESCRIPTORS]:
+        if stale.name not in kept and stale.exists():
             stale.unlink()
 
 
@@ -242,9 +296,14 @@ def query(args) -> int:
         return 1
     frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
     items = make_items(frames, identity["sequence_length"])
-    descriptors, _ = describe(model, variables, items, identity["size"], args.batch_size)
+    projection = load_projection(index / meta["projection"]) if meta.get("projection") else None
+    descriptors, _ = describe(model, variables, items, identity["size"], args.batch_size, projection=projection)
     k = min(args.top_k, len(database))
-    distances, neighbours = search(descriptors, database, k)
+    if meta.get("approximate"):
+        distances, neighbours = ApproximateIndex.load(index / meta["approximate"]).search(
+            descriptors, k, nprobe=args.nprobe, ef_search=args.ef_search)
+    else:
+        distances, neighbours = search(descriptors, database, k)
     positions = positions_of(frames, args.positions)
     for q, item in enumerate(items):
         print(f"{item[0]}:")
@@ -279,9 +338,21 @@ def main(argv=None) -> int:
             sub.add_argument("--checkpoint", required=True)
             sub.add_argument("--sequence-length", type=positive_int, default=1)
             add_image_size(sub, (392, 518))
+            compact = sub.add_argument_group("compact descriptors (first build only; the index keeps them)")
+            compact.add_argument("--projection", help="a fitted projection file (eval.py writes them) to apply")
+            compact.add_argument("--projection-dim", type=positive_int, default=0,
+                                 help="fit PCA to this many dimensions on the first build's descriptors")
+            compact.add_argument("--whiten", action="store_true", help="whiten the fitted PCA")
+            approximate = sub.add_argument_group("approximate index (default: the index's own, or exact search)")
+            approximate.add_argument("--index-kind", choices=INDEX_KINDS)
+            defaults = IndexSettings()
+            for key in ("nlist", "pq_m", "pq_bits", "hnsw_m"):
+                approximate.add_argument(f"--{key.replace('_', '-')}", type=positive_int, default=getattr(defaults, key))
         else:
             sub.add_argument("--checkpoint", help="default: the one the index was built with")
             sub.add_argument("--top-k", type=positive_int, default=5)
+            sub.add_argument("--nprobe", type=positive_int, help="IVF cells visited (default: the build's)")
+            sub.add_argument("--ef-search", type=positive_int, help="HNSW candidates kept (default: the build's)")
             sub.add_argument("--visualize", help="folder for one image grid per query")
             sub.add_argument("--radius", type=positive_float, default=25.0, help="metres for a green border")
     args = parser.parse_args(argv)

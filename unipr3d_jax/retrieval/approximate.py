@@ -31,7 +31,7 @@ class IndexSettings:
     pq_m: int = 64  # IVF-PQ sub-quantizers: pq_m * pq_bits / 8 bytes per database row
     pq_bits: int = 8
     hnsw_m: int = 32  # HNSW neighbours per node
-    ef_construction: int = 200
+    ef_construction: int = 40  # faiss's own default: build time grows with it
     train_size: int = 100_000  # database rows (evenly spaced) that train the IVF quantizers
     nprobe: int = 16
     ef_search: int = 128

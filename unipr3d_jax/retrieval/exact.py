@@ -61,17 +61,6 @@ def _merge_chunk(query_blocks, chunk, offset, best_distances, best_indices, k: i
     return jax.lax.map(merge_block, (query_blocks, best_distances, best_indices))
 
 
-def check_finite_rows(descriptors, what: str, chunk_size: int = 65536) -> None:
-    """Raises naming how many rows (and the first ones) hold NaN or infinite values: such a row would silently drop
-    out of every ranking, or rank nothing. Reads a memory-mapped array chunk by chunk."""
-    bad = []
-    for start, rows in read_chunks(descriptors, chunk_size):
-        bad += (start + np.flatnonzero(~np.isfinite(rows).all(axis=1))).tolist()
-    if bad:
-        raise ValueError(f"{what}: {len(bad)} of {len(descriptors)} descriptors hold NaN or infinite values "
-                         f"(rows {bad[:10]}{' ...' if len(bad) > 10 else ''})")
-
-
 def _checked_queries(queries, database, k: int) -> np.ndarray:
     queries = np.asarray(queries, np.float32)
     if not isinstance(k, (int, np.integer)) or k < 1:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unipr3d_jax.retrieval.store import read_chunks
+from unipr3d_jax.retrieval.store import DescriptorStore, read_chunks
 
 FORMAT = "unipr3d-projection"
 FORMAT_VERSION = 1
@@ -156,3 +156,63 @@ def load_projection(path: str | os.PathLike) -> Projection:
     settings = json.loads(metadata["settings"])
     return Projection(tensors["mean"], tensors["components"], tensors["variances"], bool(settings["whiten"]),
                       bool(settings["normalize"]), int(settings["samples"]))
+
+
+@dataclasses.dataclass(frozen=True)
+class ProjectionSettings:
+    """`dim`: PCA to this many dimensions (0: the full descriptors), whitened with `whiten`, fitted on `fit`:
+    "database" (the searched database) or a `.npy` file of descriptors (a training set's, say). `file`: a
+    projection fitted earlier instead (its dimension and whitening are its own)."""
+
+    dim: int = 0
+    whiten: bool = False
+    fit: str = "database"
+    file: str = ""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.dim or self.file)
+
+    def problems(self) -> list[str]:
+        found = []
+        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim < 0:
+            found.append(f"projection.dim: must be a number of dimensions (0: none), got {self.dim!r}")
+        if self.file and self.dim:
+            found.append("projection.file: a fitted projection has its own dimension; set projection.dim=0 with it")
+        if not isinstance(self.whiten, bool):
+            found.append(f"projection.whiten: must be True or False, got {self.whiten!r}")
+        if self.fit != "database" and not str(self.fit).endswith(".npy"):
+            found.append(f"projection.fit: 'database' or a .npy file of descriptors, got {self.fit!r}")
+        return found
+
+    def projection(self, database, chunk_size: int = 4096) -> Projection | None:
+        """The projection these settings ask for (None for the full descriptors); `database` is the sample for
+        fit="database"."""
+        if self.file:
+            return load_projection(self.file)
+        if not self.dim:
+            return None
+        sample = database if self.fit == "database" else _descriptor_file(Path(self.fit))
+        return fit_projection(moments_of(sample, chunk_size), self.dim, self.whiten)
+
+
+def _descriptor_file(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"projection.fit: {path}: no descriptor file there")
+    rows = np.load(path, mmap_mode="r")
+    if rows.ndim != 2:
+        raise ValueError(f"projection.fit: {path}: expected (N, D) descriptors, got shape {rows.shape}")
+    return rows
+
+
+def project_rows(rows, projection: Projection, path: str | os.PathLike | None = None,
+                 chunk_size: int = 65536) -> np.ndarray:
+    """`projection` of every row, chunk by chunk: in memory, or written to a float32 store at `path` (returned
+    memory-mapped)."""
+    if path is None:
+        return np.concatenate([projection(chunk) for _, chunk in read_chunks(rows, chunk_size)] or
+                              [np.zeros((0, projection.dim), np.float32)])
+    store = DescriptorStore(path, len(rows), projection.dim)
+    for _, chunk in read_chunks(rows, chunk_size):
+        store.append(projection(chunk))
+    return store.close()
