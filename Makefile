@@ -28,7 +28,8 @@ test-fast: $(VENV)/.installed
 OTHER_ISA ?= AVX
 NUMERICAL_TESTS := tests/test_backbone_parity.py tests/test_unipr3d_parity.py tests/test_heads.py \
 	tests/test_optimal_transport.py tests/test_losses.py tests/test_attention.py tests/test_model_dir.py \
-	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py
+	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py \
+	tests/test_projection.py tests/test_sharded_search.py tests/test_approximate.py
 test-other-cpu: $(VENV)/.installed
 	XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" $(NUMERICAL_TESTS)
 

@@ -107,6 +107,23 @@ TABLES = {
         "storage", "R@1", "R@5", "R@10", "top-1 same as float32", "top-10 overlap"],
         each(lambda r: [r["storage"], f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}",
                    percent(r["top1_agreement"]), percent(r["top10_overlap"])])),
+    "approximate-recall": (["approximate_search_recall"], [
+        "model", "descriptor", "search", "bytes / image", "R@1", "R@5", "R@10", "exact top-1 found",
+        "exact top-10 found"],
+        each(lambda r: [r["model"], f"{r['form']} {r['dim']}", r["search"], count(r["bytes_per_row"]),
+                        f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}", percent(r["vs_exact@1"]),
+                        percent(r["vs_exact@10"])])),
+    "approximate-scale": (["approximate_search_scale"], [
+        "database rows", "descriptor", "search", "bytes / image", "build", "per query", "exact top-1 found",
+        "exact top-10 found"],
+        each(lambda r: [f"{r['database']:,}", r["dim"], r["search"], count(r["bytes_per_row"]), seconds(r["build_s"]),
+                        ms(r["query_ms"]), percent(r["vs_exact@1"]), percent(r["vs_exact@10"])])),
+    "approximate-sharded": (["approximate_search_sharded"], [
+        "processes", "process", "database rows", "its rows", "its store", "its peak memory", "search",
+        "same neighbours as one process", "largest distance difference"],
+        each(lambda r: [r["processes"], r["process"], f"{r['database']:,}", f"{r['rows']:,}",
+                        f"{r['store_mib']:,.0f} MiB", f"{r['peak_rss_mib']:,.0f} MiB", seconds(r["search_s"]),
+                        "yes" if r["same_neighbours"] else "no", f"{r['max_distance_difference']:.1e}"])),
     "convert-memory": (["convert_memory_safetensors", "convert_memory_pt"], [
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",

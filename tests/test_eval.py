@@ -196,6 +196,27 @@ def _check_prediction_images(folder, places, predictions):
     assert verdicts == {True, False}  # both borders were checked
 
 
+def test_search_and_projection_settings_are_checked_naming_their_keys():
+    from unipr3d_jax.eval_command import check_config
+
+    config = eval_config("nordland")
+    config.search_mode, config.chunk_size = "resident", 0
+    config.index.kind, config.index.nprobe = "hnsw", 0
+    config.projection.dim, config.projection.fit = -1, "descriptors.txt"
+    with pytest.raises(ValueError) as refused:
+        check_config(config)
+    for expected in ("config.chunk_size: must be a positive integer, got 0",
+                     "config.index.nprobe: must be a positive integer, got 0",
+                     "config.index.kind: 'hnsw' is searched by faiss; search_mode 'resident' is exact search",
+                     "config.projection.dim: must be a number of dimensions (0: none), got -1",
+                     "config.projection.fit: 'database' or a .npy file of descriptors, got 'descriptors.txt'"):
+        assert expected in str(refused.value)
+    config = eval_config("nordland")
+    config.projection.dim, config.projection.file = 8, "fitted.safetensors"
+    with pytest.raises(ValueError, match="config.projection.file: a fitted projection has its own dimension"):
+        check_config(config)
+
+
 def test_challenge_submission_format(tmp_path):
     places = PlaceSet("msls_test", tmp_path, (("test/a/database/images/dbA.jpg",), ("test/a/database/images/dbB.jpg",)),
                       (("test/a/query/images/qA.jpg",),), None)
