@@ -7,11 +7,12 @@ database image, build time and query latency; and the database split over two pr
     python benchmarks/approximate_search.py --demo-workdir runs/demo --part sharded --rows 1000000
 
 recall: descriptors of the demo's trained model (and of the untrained model it starts from) on the demo world's
-MSLS val cities, single frames; PCA (plain and whitened, then L2-normalised) fitted on the world's training cities;
-each form searched exactly and through each index. "vs exact" is the fraction of exact full-descriptor search's top k found.
+MSLS val cities, single frames; PCA (plain; plain, then L2-normalised; whitened, then L2-normalised) fitted on the
+world's training cities,
+and the IVF quantizers trained on them too; each form searched exactly and through each index. "vs exact" is the fraction of exact full-descriptor search's top k found.
 scale: database rows drawn like the trained model's descriptors (each a real one's PCA coordinates plus Gaussian
 noise of half each axis's spread, then L2-normalised), 1,000 queries drawn alike; faiss on the CPU; PCA to 256
-(not whitened: the same metric, compressed) fitted on the first 100,000 rows.
+(neither whitened nor normalised: the same metric on the kept axes) fitted on the first 100,000 rows.
 sharded: the scale rows split as eval.py splits them (batches of 8, 4 rows to each process), two jax.distributed
 processes each searching its own file; against one process searching the whole file.
 """
@@ -21,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -42,17 +42,19 @@ def _overlap(found: np.ndarray, exact: np.ndarray, k: int) -> float:
     return float(np.mean([len(set(f[:k]) & set(e[:k])) / k for f, e in zip(found, exact)]))
 
 
-def _indexes(dim: int, rows: int) -> list:
-    """(label, settings) of the approximate indexes measured for `rows` database rows of `dim` values."""
+def _indexes(dim: int, rows: int, hnsw_max_rows: int = 10**9) -> list:
+    """(label, settings) of the approximate indexes measured for `rows` database rows of `dim` values (HNSW up to
+    `hnsw_max_rows`: its build is the slowest by far)."""
     from unipr3d_jax.retrieval.approximate import IndexSettings
 
-    nlist = 16 if rows < 10_000 else 1024
+    nlist = 8 if rows < 10_000 else 1024
     found = [("ivf_flat", IndexSettings(kind="ivf_flat", nlist=nlist, nprobe=max(1, nlist // 64) * 4))]
     for code_bytes in (64, 32, 16):
         if dim % code_bytes == 0 and code_bytes < dim:
             found.append((f"ivf_pq {code_bytes} B", IndexSettings(kind="ivf_pq", nlist=nlist, pq_m=code_bytes,
                                                                    nprobe=max(1, nlist // 64) * 4)))
-    found.append(("hnsw", IndexSettings(kind="hnsw", hnsw_m=32, ef_search=128)))
+    if rows <= hnsw_max_rows:
+        found.append(("hnsw", IndexSettings(kind="hnsw", hnsw_m=32, ef_search=128)))
     return found
 
 
@@ -95,26 +97,46 @@ def recall_part(demo: Path) -> None:
         _, exact_full = search(queries, database, max(KS))
         moments = moments_of(sample)
         dims = [None] + [d for d in (4096, 1024, 256, 128, 64) if d < database.shape[1] and d < len(sample)]
-        for dim, whiten in [(None, False)] + [(d, w) for d in dims[1:] for w in (False, True)]:
-            projection = None if dim is None else fit_projection(moments, dim, whiten=whiten)
-            db, q = (database, queries) if projection is None else (projection(database), projection(queries))
-            forms = [("exact", None)] + _indexes(db.shape[1], len(db))
-            for index_label, settings in forms:
+        forms = [(None, False, False)] + [(d, w, n) for d in dims[1:] for w, n in ((False, False), (False, True),
+                                                                                   (True, True))]
+        for dim, whiten, normalize in forms:
+            projection = None if dim is None else fit_projection(moments, dim, whiten=whiten, normalize=normalize)
+            db, q, train = (database, queries, sample) if projection is None else (
+                projection(database), projection(queries), projection(sample))
+            for index_label, settings in [("exact", None)] + _indexes(db.shape[1], len(db)):
                 if settings is None:
                     _, found = search(q, db, max(KS))
                     bytes_per_row = 4.0 * db.shape[1]
                 else:
-                    index = ApproximateIndex.build(db, settings)
-                    found = index.search(q, max(KS))[1]
+                    index = ApproximateIndex.build(db, settings, train=train)  # trained on the training cities
+                    found, index_label = _search_visiting_enough(index, q, index_label)
                     bytes_per_row = index.bytes_per_row()
                 recalls = recall_at_k(found, places.positives, KS)
-                form = "full" if dim is None else "pca whitened" if whiten else "pca"
+                form = "full" if dim is None else ("pca whitened" if whiten else "pca") + (
+                    ", normalised" if normalize else "")
                 rows.append({"model": label, "dim": db.shape[1], "form": form,
                              "search": index_label, "bytes_per_row": bytes_per_row,
                              **{f"R@{k}": 100 * recalls[k] for k in KS},
                              **{f"vs_exact@{k}": _overlap(found, exact_full, k) for k in KS},
                              "database": len(db), "queries": len(q), "fit_samples": len(sample)})
     report("approximate_search_recall", rows, list(rows[0]))
+
+
+def _search_visiting_enough(index, queries, label: str):
+    """(neighbours, label): an IVF index whose cells near the queries hold fewer than k rows is searched again
+    visiting twice the cells, and the label says how many it took."""
+    from unipr3d_jax.retrieval.approximate import IVF_KINDS
+
+    nprobe = index.settings.nprobe
+    while True:
+        try:
+            found = index.search(queries, max(KS), nprobe=nprobe)[1]
+        except ValueError:
+            if index.settings.kind not in IVF_KINDS or nprobe >= index.settings.nlist:
+                raise
+            nprobe = min(2 * nprobe, index.settings.nlist)
+            continue
+        return found, label if index.settings.kind not in IVF_KINDS else f"{label}, nprobe {nprobe}"
 
 
 def _drawn_like(real: np.ndarray, count: int, seed: int, chunk: int = 100_000) -> np.ndarray:
@@ -158,7 +180,7 @@ def _trained_database(demo: Path, work: Path) -> np.ndarray:
     return np.load(path)
 
 
-def scale_part(demo: Path, counts, work: Path) -> None:
+def scale_part(demo: Path, counts, work: Path, hnsw_max_rows: int) -> None:
     from unipr3d_jax.retrieval import search
     from unipr3d_jax.retrieval.approximate import ApproximateIndex
     from unipr3d_jax.retrieval.projection import fit_projection, moments_of, project_rows
@@ -173,7 +195,7 @@ def scale_part(demo: Path, counts, work: Path) -> None:
                      "bytes_per_row": 4.0 * database.shape[1], "build_s": 0.0,
                      "query_ms": 1000 * exact_s / len(queries), **{f"vs_exact@{k}": 1.0 for k in KS}})
         start = time.perf_counter()
-        projection = fit_projection(moments_of(database[:100_000]), 256)
+        projection = fit_projection(moments_of(database[:100_000]), 256, normalize=False)
         projected = project_rows(database, projection)
         fit_s = time.perf_counter() - start
         start = time.perf_counter()
@@ -182,7 +204,7 @@ def scale_part(demo: Path, counts, work: Path) -> None:
                      "build_s": fit_s, "query_ms": 1000 * (time.perf_counter() - start) / len(queries),
                      **{f"vs_exact@{k}": _overlap(found, exact, k) for k in KS}})
         for dim, (db, q) in ((database.shape[1], (database, queries)), (256, (projected, projection(queries)))):
-            for label, settings in _indexes(dim, count):
+            for label, settings in _indexes(dim, count, hnsw_max_rows):
                 start = time.perf_counter()
                 index = ApproximateIndex.build(db, settings)
                 build_s = time.perf_counter() - start + (fit_s if dim == 256 else 0.0)
@@ -215,8 +237,15 @@ def sharded_worker(work: Path, process: int, processes: int, address: str) -> No
     if process == 0:
         np.savez(work / f"found-{processes}.npz", distances=distances, indices=found)
     (work / f"memory-{process}-of-{processes}.json").write_text(json.dumps({
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "search_s": seconds,
+        "peak_rss_mib": _peak_rss_mib(), "search_s": seconds,
         "rows": len(rows), "store_mib": os.path.getsize(work / f"part-{process}-of-{processes}.npy") / 2**20}))
+
+
+def _peak_rss_mib() -> float:
+    """This process's resident-memory high-water mark since it started (VmHWM; ru_maxrss would carry the parent's
+    peak over the fork)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
 
 
 def sharded_part(demo: Path, count: int, work: Path) -> None:
@@ -241,9 +270,11 @@ def sharded_part(demo: Path, count: int, work: Path) -> None:
             measured = json.loads((work / f"memory-{p}-of-{processes}.json").read_text())
             rows.append({"processes": processes, "process": p, "database": count, **measured})
     one, two = (np.load(work / f"found-{n}.npz") for n in (1, 2))
-    for row in rows:
-        row["same_neighbours"] = bool((one["indices"] == two["indices"]).all())
-        row["max_distance_difference"] = float(np.abs(one["distances"] - two["distances"]).max())
+    differing = one["indices"] != two["indices"]
+    other_sets = sum(set(a) != set(b) for a, b in zip(one["indices"], two["indices"]))
+    for row in rows:  # rank by rank distances, and which slots name another row (ties within float32 rounding)
+        row.update(differing_slots=int(differing.sum()), slots=int(differing.size), queries_with_other_sets=other_sets,
+                   max_distance_difference=float(np.abs(one["distances"] - two["distances"]).max()))
     report("approximate_search_sharded", rows, list(rows[0]))
 
 
@@ -264,6 +295,7 @@ def main() -> None:
     parser.add_argument("--demo-workdir", type=Path, default=REPO / "runs" / "demo")
     parser.add_argument("--part", choices=("recall", "scale", "sharded"), required=True)
     parser.add_argument("--rows", type=int, nargs="+", default=[100_000, 1_000_000])
+    parser.add_argument("--hnsw-max-rows", type=int, default=100_000, help="scale: no HNSW over more rows")
     parser.add_argument("--work", type=Path, help="where drawn rows are kept between runs (default: a temporary one)")
     args = parser.parse_args()
     if not (args.demo_workdir / "train" / "model").is_dir():
@@ -275,7 +307,7 @@ def main() -> None:
         if args.part == "recall":
             recall_part(args.demo_workdir)
         elif args.part == "scale":
-            scale_part(args.demo_workdir, args.rows, work)
+            scale_part(args.demo_workdir, args.rows, work, args.hnsw_max_rows)
         else:
             sharded_part(args.demo_workdir, max(args.rows), work)
 

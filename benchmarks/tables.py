@@ -108,11 +108,11 @@ TABLES = {
         each(lambda r: [r["storage"], f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}",
                    percent(r["top1_agreement"]), percent(r["top10_overlap"])])),
     "approximate-recall": (["approximate_search_recall"], [
-        "model", "descriptor", "search", "bytes / image", "R@1", "R@5", "R@10", "exact top-1 found",
-        "exact top-10 found"],
-        each(lambda r: [r["model"], f"{r['form']} {r['dim']}", r["search"], count(r["bytes_per_row"]),
-                        f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}", percent(r["vs_exact@1"]),
-                        percent(r["vs_exact@10"])])),
+        "descriptor", "search", "R@1", "R@5", "R@10", "exact top-1 found", "exact top-10 found"],
+        lambda records: [_recall_row(r) for r in records if r["model"] == "trained"]),
+    "approximate-recall-untrained": (["approximate_search_recall"], [
+        "descriptor", "search", "R@1", "R@5", "R@10", "exact top-1 found", "exact top-10 found"],
+        lambda records: [_recall_row(r) for r in records if r["model"] == "untrained" and r["search"] == "exact"]),
     "approximate-scale": (["approximate_search_scale"], [
         "database rows", "descriptor", "search", "bytes / image", "build", "per query", "exact top-1 found",
         "exact top-10 found"],
@@ -120,10 +120,11 @@ TABLES = {
                         ms(r["query_ms"]), percent(r["vs_exact@1"]), percent(r["vs_exact@10"])])),
     "approximate-sharded": (["approximate_search_sharded"], [
         "processes", "process", "database rows", "its rows", "its store", "its peak memory", "search",
-        "same neighbours as one process", "largest distance difference"],
+        "neighbour slots unlike one process's", "queries with other neighbour sets", "largest distance difference"],
         each(lambda r: [r["processes"], r["process"], f"{r['database']:,}", f"{r['rows']:,}",
                         f"{r['store_mib']:,.0f} MiB", f"{r['peak_rss_mib']:,.0f} MiB", seconds(r["search_s"]),
-                        "yes" if r["same_neighbours"] else "no", f"{r['max_distance_difference']:.1e}"])),
+                        f"{r['differing_slots']} of {r['slots']:,}", r["queries_with_other_sets"],
+                        f"{r['max_distance_difference']:.1e}"])),
     "convert-memory": (["convert_memory_safetensors", "convert_memory_pt"], [
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
@@ -133,6 +134,11 @@ TABLES = {
         each(lambda r: [r["dtype"], r["remat"], seconds(r["compile_s"]), ms(r["step_ms"]), count(r["images_per_s"]),
                    f"{r['temp_MB']:.0f} MB"])),
 }
+
+
+def _recall_row(r: dict) -> list:
+    return [f"{r['form']} {r['dim']}", r["search"], f"{r['R@1']:.1f}", f"{r['R@5']:.1f}", f"{r['R@10']:.1f}",
+            percent(r["vs_exact@1"]), percent(r["vs_exact@10"])]
 
 
 def _sinkhorn_rows(records: list[dict]) -> list[list]:

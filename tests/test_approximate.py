@@ -50,6 +50,15 @@ def test_approximate_indexes_recall_most_exact_neighbours(settings, least_recall
         assert index.bytes_per_row() < database.shape[1] * 4 / 2
 
 
+def test_an_index_trained_on_other_rows_holds_the_database():
+    database, _ = _clustered(count=200)
+    training, queries = _clustered(count=2000, seed=1)  # more rows than the database has to train 256-code PQ
+    index = ApproximateIndex.build(database, IndexSettings(kind="ivf_flat", nlist=8), train=training)
+    assert index.rows == 200
+    np.testing.assert_array_equal(index.search(queries, 5, nprobe=8)[1], brute_force_search(queries, database, 5)[1])
+    assert ApproximateIndex.build(database, IndexSettings(kind="ivf_pq", nlist=8, pq_m=8), train=training).rows == 200
+
+
 def test_a_saved_index_reads_back_with_its_settings(tmp_path):
     database, queries = _clustered(count=1000)
     settings = IndexSettings(kind="ivf_pq", nlist=8, pq_m=4, nprobe=3, train_size=600)
@@ -64,9 +73,10 @@ def test_a_saved_index_reads_back_with_its_settings(tmp_path):
 
 def test_bad_index_settings_and_files_are_refused(tmp_path):
     database, queries = _clustered(count=400)
-    with pytest.raises(ValueError, match="nlist=1024 IVF cells need at least as many training rows; the database "
-                                         "has 400"):
+    with pytest.raises(ValueError, match="nlist=1024 IVF cells need at least as many training rows; there are 400"):
         ApproximateIndex.build(database, IndexSettings(kind="ivf_flat"))
+    with pytest.raises(ValueError, match="pq_bits=10 codes need at least 1024 training rows; there are 400"):
+        ApproximateIndex.build(database, IndexSettings(kind="ivf_pq", nlist=4, pq_m=4, pq_bits=10))
     with pytest.raises(ValueError, match="pq_m: must divide the descriptor dimension 32, got 5"):
         ApproximateIndex.build(database, IndexSettings(kind="ivf_pq", nlist=4, pq_m=5))
     with pytest.raises(ValueError, match=r"kind: must be one of \('exact', 'ivf_flat', 'ivf_pq', 'hnsw'\), got 'lsh'"):

@@ -98,15 +98,17 @@ def score(places: PlaceSet, database: np.ndarray | DatabaseShard, queries: np.nd
     top_k = top_k or max(ks)
     check_finite_shard(shard, f"{places.name} database", search.chunk_size)
     check_finite_shard(DatabaseShard.whole(queries), f"{places.name} queries", search.chunk_size)
-    start = time.perf_counter()
     metrics = {"num_queries": len(queries), "num_database": shard.total, "full_dim": shard.dim}
+    start = time.perf_counter()
     if projection.enabled:
         fitted = _fitted_projection(projection, shard, prefix)
         path = _part_path(prefix, "_database_projected.npy", shard)
         shard = dataclasses.replace(shard, rows=together(lambda: project_rows(shard.rows, fitted, path,
                                                                               search.chunk_size), shard.split))
         queries = fitted(queries)
-        metrics.update(projection_whitened=fitted.whiten, projection_samples=fitted.samples)
+        metrics.update(projection_whitened=fitted.whiten, projection_samples=fitted.samples,
+                       projection_seconds=time.perf_counter() - start)
+        start = time.perf_counter()
     distances, predictions = search_shards(queries, shard, top_k,
                                            search.searcher(_part_path(prefix, "_index.safetensors", shard)))
     metrics.update(descriptor_dim=shard.dim, search_backend=search.method())

@@ -17,6 +17,7 @@ import numpy as np
 from unipr3d_jax.retrieval.store import read_chunks
 
 INDEX_KINDS = ("exact", "ivf_flat", "ivf_pq", "hnsw")
+IVF_KINDS = ("ivf_flat", "ivf_pq")
 FORMAT = "unipr3d-approximate-index"
 FORMAT_VERSION = 1
 
@@ -62,6 +63,15 @@ class IndexSettings:
                 "hnsw": f"HNSW{self.hnsw_m},Flat"}[self.kind]
 
 
+def _check_training_rows(rows: int, settings: IndexSettings) -> None:
+    if rows < settings.nlist:
+        raise ValueError(f"index settings: nlist={settings.nlist} IVF cells need at least as many training rows; "
+                         f"there are {rows} (train_size {settings.train_size}): lower nlist")
+    if settings.kind == "ivf_pq" and rows < 2 ** settings.pq_bits:
+        raise ValueError(f"index settings: pq_bits={settings.pq_bits} codes need at least {2 ** settings.pq_bits} "
+                         f"training rows; there are {rows}: lower pq_bits")
+
+
 def _faiss():
     try:
         import faiss
@@ -78,8 +88,9 @@ class ApproximateIndex:
         self.index, self.settings = index, settings
 
     @classmethod
-    def build(cls, database, settings: IndexSettings, chunk_size: int = 65536) -> "ApproximateIndex":
-        """Trains the index on `train_size` evenly spaced rows (IVF kinds) and adds every row, chunk by chunk."""
+    def build(cls, database, settings: IndexSettings, chunk_size: int = 65536, train=None) -> "ApproximateIndex":
+        """Trains the index (IVF kinds) on `train` (rows like the database's, e.g. a training set's) or else on
+        `train_size` evenly spaced database rows, and adds every database row, chunk by chunk."""
         faiss = _faiss()
         count, dim = database.shape
         problems = settings.problems(dim)
@@ -87,15 +98,14 @@ class ApproximateIndex:
             problems.append("kind: 'exact' needs no index (use retrieval.search)")
         if problems:
             raise ValueError("index settings: " + "; ".join(problems))
-        if settings.kind != "hnsw" and min(count, settings.train_size) < settings.nlist:
-            raise ValueError(f"index settings: nlist={settings.nlist} IVF cells need at least as many training rows; "
-                             f"the database has {count} (train_size {settings.train_size}): lower nlist")
         index = faiss.index_factory(dim, settings.factory())
-        if settings.kind == "hnsw":
+        if settings.kind not in IVF_KINDS:
             index.hnsw.efConstruction = settings.ef_construction
         else:
-            sample = np.unique(np.linspace(0, count - 1, min(count, settings.train_size)).astype(np.int64))
-            index.train(np.ascontiguousarray(database[sample], np.float32))
+            if train is None:
+                train = database[np.unique(np.linspace(0, count - 1, min(count, settings.train_size)).astype(np.int64))]
+            _check_training_rows(len(train), settings)
+            index.train(np.ascontiguousarray(train, np.float32))
         for _, rows in read_chunks(database, chunk_size):
             index.add(np.ascontiguousarray(rows, np.float32))
         return cls(index, settings)

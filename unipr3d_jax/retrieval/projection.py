@@ -160,12 +160,15 @@ def load_projection(path: str | os.PathLike) -> Projection:
 
 @dataclasses.dataclass(frozen=True)
 class ProjectionSettings:
-    """`dim`: PCA to this many dimensions (0: the full descriptors), whitened with `whiten`, fitted on `fit`:
-    "database" (the searched database) or a `.npy` file of descriptors (a training set's, say). `file`: a
-    projection fitted earlier instead (its dimension and whitening are its own)."""
+    """`dim`: PCA to this many dimensions (0: the full descriptors), whitened with `whiten`, L2-normalised with
+    `normalize` (as NetVLAD does after PCA whitening; off, squared distances are those of the kept axes, the full
+    descriptor's as the axes left out carry less), fitted on `fit`: "database" (the searched database) or a `.npy`
+    file of descriptors (a training set's, say). `file`: a projection fitted earlier instead (its dimension,
+    whitening and normalisation are its own)."""
 
     dim: int = 0
     whiten: bool = False
+    normalize: bool = True
     fit: str = "database"
     file: str = ""
 
@@ -179,8 +182,9 @@ class ProjectionSettings:
             found.append(f"projection.dim: must be a number of dimensions (0: none), got {self.dim!r}")
         if self.file and self.dim:
             found.append("projection.file: a fitted projection has its own dimension; set projection.dim=0 with it")
-        if not isinstance(self.whiten, bool):
-            found.append(f"projection.whiten: must be True or False, got {self.whiten!r}")
+        for key in ("whiten", "normalize"):
+            if not isinstance(getattr(self, key), bool):
+                found.append(f"projection.{key}: must be True or False, got {getattr(self, key)!r}")
         if self.fit != "database" and not str(self.fit).endswith(".npy"):
             found.append(f"projection.fit: 'database' or a .npy file of descriptors, got {self.fit!r}")
         return found
@@ -193,7 +197,7 @@ class ProjectionSettings:
         if not self.dim:
             return None
         sample = database if self.fit == "database" else _descriptor_file(Path(self.fit))
-        return fit_projection(moments_of(sample, chunk_size), self.dim, self.whiten)
+        return fit_projection(moments_of(sample, chunk_size), self.dim, self.whiten, self.normalize)
 
 
 def _descriptor_file(path: Path) -> np.ndarray:
