@@ -8,8 +8,8 @@ database image, build time and query latency; and the database split over two pr
 
 recall: descriptors of the demo's trained model (and of the untrained model it starts from) on the demo world's
 MSLS val cities, single frames; PCA (plain; plain, then L2-normalised; whitened, then L2-normalised) fitted on the
-world's training cities,
-and the IVF quantizers trained on them too; each form searched exactly and through each index. "vs exact" is the fraction of exact full-descriptor search's top k found.
+world's training cities, which train the IVF quantizers too; each form searched exactly and through each index.
+"vs exact" is the fraction of exact full-descriptor search's top k found.
 scale: database rows drawn like the trained model's descriptors (each a real one's PCA coordinates plus Gaussian
 noise of half each axis's spread, then L2-normalised), 1,000 queries drawn alike; faiss on the CPU; PCA to 256
 (neither whitened nor normalised: the same metric on the kept axes) fitted on the first 100,000 rows.

@@ -215,14 +215,15 @@ class Describer:
                   disable=jax.process_index() != 0, leave=False) as bar:
             for batch, loaded in zip(plan, batches):
                 descriptors, cache = self._describe(batch, loaded, cache, length)
-                if split:  # this process's rows of the batch that are items
+                if split:  # this process's rows of the batch that are items (`kept` is sorted)
                     local = multihost_utils.global_array_to_host_local_array(descriptors, self.mesh,
                                                                               batch_sharding(self.mesh).spec)
-                    rows = np.asarray(local)[:len(kept[(kept >= resumed + batch.start)
-                                                       & (kept < resumed + batch.start + batch.count)])]
+                    first = resumed + batch.start
+                    ours = np.searchsorted(kept, first + batch.count) - np.searchsorted(kept, first)
+                    found = np.asarray(local)[:ours]
                 else:
-                    rows = np.asarray(multihost_utils.process_allgather(descriptors, tiled=True))[:batch.count]
-                out.append(rows if self.projection is None else self.projection(rows))
+                    found = np.asarray(multihost_utils.process_allgather(descriptors, tiled=True))[:batch.count]
+                out.append(found if self.projection is None else self.projection(found))
                 if progress is not None:
                     out.record(progress, resumed + batch.start + batch.count)
                 bar.update(batch.count * length)

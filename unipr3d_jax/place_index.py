@@ -347,7 +347,8 @@ def main(argv=None) -> int:
             approximate.add_argument("--index-kind", choices=INDEX_KINDS)
             defaults = IndexSettings()
             for key in ("nlist", "pq_m", "pq_bits", "hnsw_m"):
-                approximate.add_argument(f"--{key.replace('_', '-')}", type=positive_int, default=getattr(defaults, key))
+                approximate.add_argument(f"--{key.replace('_', '-')}", type=positive_int,
+                                         default=getattr(defaults, key))
         else:
             sub.add_argument("--checkpoint", help="default: the one the index was built with")
             sub.add_argument("--top-k", type=positive_int, default=5)

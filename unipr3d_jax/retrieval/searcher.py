@@ -39,7 +39,8 @@ class SearchSettings:
             found.append(f"chunk_size: must be a positive integer, got {self.chunk_size!r}")
         found += [f"index.{problem}" for problem in self.index.problems()]
         if self.index.kind != "exact" and self.mode == "resident":
-            found.append(f"index.kind: {self.index.kind!r} is searched by faiss; search_mode 'resident' is exact search")
+            found.append(f"index.kind: {self.index.kind!r} is searched by faiss; search_mode 'resident' is exact "
+                         "search")
         return found
 
     def check(self) -> None:
