@@ -19,7 +19,7 @@ from unipr3d_jax.data.msls import VAL_CITIES, msls_places
 from unipr3d_jax.data.synthetic import write_msls
 from unipr3d_jax.retrieval import brute_force_search, recall_at_k
 from unipr3d_jax.retrieval.approximate import ApproximateIndex
-from unipr3d_jax.retrieval.projection import load_projection
+from unipr3d_jax.retrieval.projection import fit_projection, load_projection, moments_of
 from unipr3d_jax.retrieval.sharded import owned_items
 
 pytestmark = pytest.mark.slow
@@ -105,8 +105,8 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     with np.load(workdir / "msls_val_seq_predictions.npz") as again:
         np.testing.assert_array_equal(again["predictions"], saved[0]["predictions"])
 
-    # Search-time settings reuse the stores: PCA fitted on process 0's part, an IVF-Flat index over each process's
-    # projected rows (every cell visited, so exact), the lists merged.
+    # Search-time settings reuse the stores: PCA fitted on the whole database (the processes' moments combined), an
+    # IVF-Flat index over each process's projected rows (every cell visited, so exact), the lists merged.
     address = f"localhost:{free_port()}"
     hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", workdir, "--config.distributed.enabled=True",
                                     f"--config.distributed.coordinator_address={address}",
@@ -119,8 +119,14 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     assert all(h.returncode == 0 for h in hosts), "\n\n".join(e[-2500:] for _, e in outputs)
     compact = json.loads((workdir / "results.json").read_text())["msls_val_seq"]
     assert compact["described_items"] == 0 and compact["descriptor_dim"] == 4
-    assert compact["projection_samples"] == len(kept[0])  # process 0's part of the database
+    assert compact["projection_samples"] == count
     projection = load_projection(workdir / "msls_val_seq_projection.safetensors")
+    full = np.zeros((count, shards[0].shape[1]), np.float32)
+    for rows, items in zip(shards, kept):
+        full[items] = rows
+    whole_fit = fit_projection(moments_of(full), 4)
+    np.testing.assert_allclose(projection.components, whole_fit.components, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(projection.variances, whole_fit.variances, rtol=1e-5)
     for i, items in enumerate(kept):
         assert ApproximateIndex.load(workdir / f"msls_val_seq_index.process-{i}-of-2.safetensors").rows == len(items)
     database = np.zeros((count, 4), np.float32)

@@ -87,7 +87,7 @@ def test_a_compact_index_keeps_its_projection_on_append_and_is_searched_through_
     assert main(["build", "--images", str(root / "walk1"), *common, "--projection-dim", "4", "--whiten",
                  "--index-kind", "hnsw", "--hnsw-m", "8"]) == 0
     meta, first = read_index(index)
-    assert first.shape == (6, 4) and meta["approximate"] == "approximate-0.safetensors"
+    assert first.shape == (6, 4) and meta["parts"][0]["approximate"] == "approximate-0.safetensors"
     projection = load_projection(index / meta["projection"])
     assert projection.samples == 6 and projection.whiten
     model, variables = load_unipr3d(root / "model")
@@ -102,7 +102,7 @@ def test_a_compact_index_keeps_its_projection_on_append_and_is_searched_through_
 
     assert main(["build", "--images", str(root / "walk2"), *common]) == 0  # the projection and the index kind kept
     meta, both = read_index(index)
-    assert both.shape == (10, 4) and meta["approximate"] == "approximate-1.safetensors"
+    assert both.shape == (10, 4) and meta["parts"][0]["approximate"] == "approximate-1.safetensors"
     assert not (index / "approximate-0.safetensors").exists()
     np.testing.assert_array_equal(both[:6], first)
     np.testing.assert_allclose(both[6:], projection(full("walk2")), rtol=0, atol=1e-5)

@@ -18,9 +18,10 @@ from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.pass_progress import PassProgress
 from unipr3d_jax.retrieval import recall_at_k
-from unipr3d_jax.retrieval.projection import Projection, ProjectionSettings, project_rows, save_projection
+from unipr3d_jax.retrieval.projection import ProjectionSettings, project_rows, save_projection
 from unipr3d_jax.retrieval.searcher import SearchSettings
-from unipr3d_jax.retrieval.sharded import DatabaseShard, check_finite_shard, search_shards, shard_store_path, together
+from unipr3d_jax.retrieval.sharded import (DatabaseShard, check_finite_shard, from_process_zero, search_shards,
+                                           shard_projection, shard_store_path, together)
 from unipr3d_jax.match_grids import write_match_grid
 
 
@@ -49,7 +50,7 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
         passes[name] = describer.stats
     database, queries = descriptors["database"], descriptors["queries"]
     if isinstance(database, DatabaseShard) and database.split:
-        queries = _from_process_zero(queries, (len(places.queries), database.dim))
+        queries = from_process_zero(queries, (len(places.queries), database.dim))
     elif jax.process_index() != 0:
         return None
     outcome = score(places, database, queries, ks, top_k, search, projection, store_prefix)
@@ -60,14 +61,6 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
                               resumed_items=sum(p["resumed"] for p in passes.values()),
                               described_items=sum(p["described"] for p in passes.values()))
     return outcome
-
-
-def _from_process_zero(rows: np.ndarray | None, shape, dtype=np.float32) -> np.ndarray:
-    """Process 0's `rows` on every process (the others pass None)."""
-    from jax.experimental import multihost_utils
-
-    local = np.asarray(rows, dtype) if jax.process_index() == 0 else np.zeros(shape, dtype)
-    return np.asarray(multihost_utils.broadcast_one_to_all(local))
 
 
 def _check_not_empty(places: PlaceSet) -> None:
@@ -101,7 +94,9 @@ def score(places: PlaceSet, database: np.ndarray | DatabaseShard, queries: np.nd
     metrics = {"num_queries": len(queries), "num_database": shard.total, "full_dim": shard.dim}
     start = time.perf_counter()
     if projection.enabled:
-        fitted = _fitted_projection(projection, shard, prefix)
+        fitted = shard_projection(projection, shard)
+        if jax.process_index() == 0 and prefix is not None and not projection.file:
+            save_projection(fitted, prefix.with_name(prefix.name + "_projection.safetensors"))
         path = _part_path(prefix, "_database_projected.npy", shard)
         shard = dataclasses.replace(shard, rows=together(lambda: project_rows(shard.rows, fitted, path,
                                                                               search.chunk_size), shard.split))
@@ -125,24 +120,6 @@ def _part_path(prefix: Path | None, suffix: str, shard: DatabaseShard) -> Path |
         return None
     path = prefix.with_name(prefix.name + suffix)
     return shard_store_path(path, jax.process_index(), jax.process_count()) if shard.split else path
-
-
-def _fitted_projection(settings: ProjectionSettings, shard: DatabaseShard, prefix: Path | None) -> Projection:
-    """The projection on every process: fitted (on the database, with a split database on process 0's part) or
-    read on process 0 and sent to the others; saved beside the stores by process 0."""
-    lead = jax.process_index() == 0
-    fitted = together(lambda: settings.projection(shard.rows) if lead or not shard.split else None, shard.split)
-    if shard.split:
-        shapes = _from_process_zero(np.array(fitted.components.shape if lead else (0, 0)), (2,), np.int32)
-        dim, input_dim = (int(n) for n in shapes)
-        arrays = [_from_process_zero(getattr(fitted, name) if lead else None, shape)
-                  for name, shape in (("mean", (input_dim,)), ("components", (dim, input_dim)), ("variances", (dim,)))]
-        flags = _from_process_zero(np.array([fitted.whiten, fitted.normalize, fitted.samples]) if lead else None, (3,),
-                                   np.int32)
-        fitted = Projection(*arrays, whiten=bool(flags[0]), normalize=bool(flags[1]), samples=int(flags[2]))
-    if lead and prefix is not None and not settings.file:
-        save_projection(fitted, prefix.with_name(prefix.name + "_projection.safetensors"))
-    return fitted
 
 
 def write_prediction_images(folder: Path, places: PlaceSet, predictions: np.ndarray, count: int,

@@ -9,11 +9,17 @@ that made it; adding images to an index appends, and an index made by another mo
 make the descriptors compact (`--projection FILE`, or `--projection-dim N` fitted on the first build's images) and
 give it an approximate index (`--index-kind ivf_flat|ivf_pq|hnsw`, rebuilt over every item on each build); both
 stay with the index (docs/evaluation.md says what each costs in recall).
+
+With `--num-processes N --process-id I --coordinator-address HOST:PORT` (one command per process, as for eval.py,
+over one index folder that every process sees) each process keeps the descriptors its devices described as its own
+part of the index and searches them, and the per-process lists are merged (`retrieval.sharded`). An index built by
+N processes is appended to by N and queried by N or by one.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -34,8 +40,9 @@ from unipr3d_jax.match_grids import write_match_grid
 from unipr3d_jax.pass_progress import PassProgress, ResumeRefused
 from unipr3d_jax.retrieval import search
 from unipr3d_jax.retrieval.approximate import INDEX_KINDS, ApproximateIndex, IndexSettings
-from unipr3d_jax.retrieval.projection import (Projection, fit_projection, load_projection, moments_of,
-                                              save_projection)
+from unipr3d_jax.retrieval.projection import Projection, ProjectionSettings, load_projection, save_projection
+from unipr3d_jax.retrieval.sharded import (DatabaseShard, merge_lists, search_shards, shard_projection,
+                                           shard_store_path, together)
 
 INDEX_FILE = "index.json"
 LEGACY_DESCRIPTORS = "descriptors.npy"  # indexes built before descriptors files were numbered
@@ -61,8 +68,9 @@ def model_identity(model, variables) -> str:
     return digest.hexdigest()[:16]
 
 
-def list_frames(source: Path, frames_dir: Path, video_stride: int = 10) -> list[Path]:
-    """Images of a folder (sorted by name) or every `video_stride`-th frame of a video, written as JPEGs."""
+def list_frames(source: Path, frames_dir: Path, video_stride: int = 10, write: bool = True) -> list[Path]:
+    """Images of a folder (sorted by name) or every `video_stride`-th frame of a video, written as JPEGs (with
+    `write`; without, only named: another process writes them)."""
     import cv2
 
     if source.is_dir():
@@ -71,7 +79,8 @@ def list_frames(source: Path, frames_dir: Path, video_stride: int = 10) -> list[
         capture = cv2.VideoCapture(str(source))
         if not capture.isOpened():
             raise DatasetError(f"{source}: cannot open the video")
-        frames_dir.mkdir(parents=True, exist_ok=True)
+        if write:
+            frames_dir.mkdir(parents=True, exist_ok=True)
         frames, number = [], 0
         while True:
             ok, frame = capture.read()
@@ -79,7 +88,8 @@ def list_frames(source: Path, frames_dir: Path, video_stride: int = 10) -> list[
                 break
             if number % video_stride == 0:
                 frames.append(frames_dir / f"{source.stem}_{number:07d}.jpg")
-                cv2.imwrite(str(frames[-1]), frame)
+                if write:
+                    cv2.imwrite(str(frames[-1]), frame)
             number += 1
     else:
         raise DatasetError(f"{source}: expected a folder of images or a video ({'/'.join(VIDEO_SUFFIXES)})")
@@ -125,30 +135,40 @@ def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:
 
 
 def describe(model, variables, items: list[list[str]], size_hw, batch_size: int,
-             progress: PassProgress | None = None, projection: Projection | None = None) -> tuple[np.ndarray, dict]:
+             progress: PassProgress | None = None, projection: Projection | None = None,
+             split: bool = False) -> tuple[np.ndarray | DatabaseShard, dict]:
     """(descriptors, the pass's stats) of the items `make_items` made, on every device, projected with
     `projection`; the frames that overlapping windows share go through DINOv2 once (unipr3d_jax.inference). With
-    `progress`, into its store, continuing what an interrupted build of the same items left there."""
+    `progress`, into its store, continuing what an interrupted build of the same items left there; with `split`
+    too, each process keeps its own rows in its own part of that store (a `DatabaseShard`)."""
     from unipr3d_jax.inference import Describer
 
     describer = Describer(model, variables, batch_size=batch_size, projection=projection)
     descriptors = describer(items, LoadFrames(Path(), tuple(size_hw)), desc="describing",
-                            store_path=None if progress is None else progress.store, progress=progress)
+                            store_path=None if progress is None else progress.store, progress=progress,
+                            split_store=split)
     return descriptors, describer.stats
 
 
-def _pending(index: Path, identity: dict, items: list[list[str]]) -> PassProgress:
-    """The store of this build's descriptors until the index names them: an interrupted build of the same items
-    continues there; one of other items or settings is described again from the start."""
+def _pending(index: Path, identity: dict, items: list[list[str]], process: int, processes: int) -> PassProgress:
+    """The store of this build's descriptors until the index names them (with several processes, each its own
+    part): an interrupted build of the same items continues there; one of other items or settings is described
+    again from the start."""
     digest = hashlib.sha256(json.dumps(items).encode()).hexdigest()
     progress = PassProgress(index / PENDING_FILE, {"identity": identity, "items_sha256": digest})
+    own = progress.at(_part_path(index / PENDING_FILE, process, processes))
     try:
-        progress.items_done(len(items))
+        own.items_done(len(items))
     except ResumeRefused:
-        print(f"{index}: the unfinished build left there was of other images or settings; describing from the "
+        print(f"{own.store}: the unfinished build left there was of other images or settings; describing from the "
               "start", file=sys.stderr)
         progress = PassProgress(progress.store, progress.settings, resume=False)
     return progress
+
+
+def _part_path(path: Path, process: int, processes: int) -> Path:
+    """A file of the index, or with several processes this process's part of it."""
+    return path if processes == 1 else shard_store_path(path, process, processes)
 
 
 def _item_position(item, positions):
@@ -156,11 +176,17 @@ def _item_position(item, positions):
 
 
 def build(args) -> int:
-    """One build at a time per index (a second is refused naming the first): each appends to what the last left."""
+    """One build at a time per index (a second is refused naming the first; process 0 holds the lock for all):
+    each appends to what the last left."""
+    import jax
+
     lock = FolderLock(Path(args.index), BUILD_LOCK, "a running place index build",
                       "wait for it to finish, then build again to append")
-    with lock:
+    together(lambda: lock.acquire() if jax.process_index() == 0 else None, jax.process_count() > 1)
+    try:
         return _build(args)
+    finally:
+        lock.release()
 
 
 def _projection(index: Path, old: dict | None, args) -> tuple[Projection | None, int]:
@@ -177,11 +203,11 @@ def _projection(index: Path, old: dict | None, args) -> tuple[Projection | None,
     return (load_projection(args.projection) if args.projection else None), args.projection_dim
 
 
-def _approximate_settings(index: Path, old: dict | None, args) -> IndexSettings:
+def _approximate_settings(index: Path, parts: list[IndexPart] | None, args) -> IndexSettings:
     """The approximate index asked for (--index-kind and its parameters), or the one the index has."""
     if args.index_kind is None:
-        if old is not None and old.get("approximate"):
-            return ApproximateIndex.load(index / old["approximate"]).settings
+        if parts is not None and parts[0].approximate is not None:
+            return ApproximateIndex.load(parts[0].approximate).settings
         return IndexSettings()
     settings = IndexSettings(kind=args.index_kind, nlist=args.nlist, pq_m=args.pq_m, pq_bits=args.pq_bits,
                              hnsw_m=args.hnsw_m)
@@ -192,13 +218,20 @@ def _approximate_settings(index: Path, old: dict | None, args) -> IndexSettings:
 
 
 def _build(args) -> int:
+    import jax
+
     from unipr3d_jax import load_unipr3d
 
+    process, processes = jax.process_index(), jax.process_count()
+    split, lead = processes > 1, process == 0
     model, variables = load_unipr3d(args.checkpoint)
     index = Path(args.index)
-    old, old_descriptors = read_index(index) if (index / INDEX_FILE).is_file() else (None, None)
+    old, old_parts = read_parts(index) if (index / INDEX_FILE).is_file() else (None, None)
+    if old is not None and len(old_parts) != processes:
+        raise ValueError(f"{index}: built by {len(old_parts)} process(es); append to it with as many (this build "
+                         f"runs on {processes})")
     projection, fit_dim = _projection(index, old, args)
-    approximate = _approximate_settings(index, old, args)
+    approximate = _approximate_settings(index, old_parts, args)
     identity = {"model": model_identity(model, variables), "checkpoint": str(args.checkpoint),
                 "descriptor_dim": fit_dim or (projection.dim if projection else model.config.descriptor_dim),
                 "sequence_length": args.sequence_length, "size": list(args.image_size)}
@@ -206,73 +239,146 @@ def _build(args) -> int:
         clash = {k: (old["identity"][k], identity[k]) for k in ("model", "descriptor_dim", "sequence_length", "size")
                  if old["identity"][k] != identity[k]}
         if clash:
-            print(f"error: {index} was built with other settings {clash} (stored, requested); use a new index",
-                  file=sys.stderr)
-            return 1
-    frames = list_frames(Path(args.images), index / "frames", args.video_stride)
+            raise ValueError(f"{index} was built with other settings {clash} (stored, requested); use a new index")
+    # Process 0 writes a video's frames; the others go on once they are there.
+    frames = together(lambda: list_frames(Path(args.images), index / "frames", args.video_stride, write=lead), split)
     positions = positions_of(frames, args.positions)
     items = make_items(frames, args.sequence_length)
-    pending = _pending(index, dict(identity, projection_from=str(args.projection or "")), items)
-    descriptors, stats = describe(model, variables, items, args.image_size, args.batch_size, pending, projection)
+    pending = _pending(index, dict(identity, projection_from=str(args.projection or "")), items, process, processes)
+    described, stats = describe(model, variables, items, args.image_size, args.batch_size, pending, projection, split)
+    shard = described if split else DatabaseShard.whole(described)
     if fit_dim:
-        projection = fit_projection(moments_of(descriptors), fit_dim, args.whiten)
-        descriptors = projection(descriptors)
+        projection = shard_projection(ProjectionSettings(dim=fit_dim, whiten=args.whiten, normalize=True), shard)
+        shard = dataclasses.replace(shard, rows=projection(shard.rows))
     entries = [{"item": item, "position": _item_position(item, positions)} for item in items]
+    rows, numbers = np.asarray(shard.rows, np.float32), shard.indices
     if old is not None:
-        descriptors = np.concatenate([old_descriptors, descriptors])
+        own = old_parts[process]
+        rows = np.concatenate([own.descriptors, rows])
+        numbers = np.concatenate([own.items, numbers + len(old["entries"])])
         entries = old["entries"] + entries
-    write_index(index, identity, entries, descriptors, 0 if old is None else old.get("generation", 0) + 1,
-                projection, approximate)
-    for part in (pending.path, pending.store):  # after the index names the descriptors: a kill before keeps them
+    generation = 0 if old is None else old.get("generation", 0) + 1
+    together(lambda: write_part(index, generation, rows, numbers, approximate, process, processes), split)
+    together(lambda: write_meta(index, identity, entries, generation, processes, approximate, projection)
+             if lead else None, split)
+    own_pending = pending.at(_part_path(pending.store, process, processes))
+    for part in (own_pending.path, own_pending.store):  # after the index names them: a kill before keeps them
         part.unlink()
-    resumed = f", {stats['resumed']} of them described by an interrupted build" if stats["resumed"] else ""
-    searched = "" if approximate.kind == "exact" else f", {approximate.kind} index"
-    print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors {descriptors.shape}{searched}")
+    if lead:
+        remove_stale(index)
+        resumed = f", {stats['resumed']} of them described by an interrupted build" if stats["resumed"] else ""
+        searched = "" if approximate.kind == "exact" else f", {approximate.kind} index"
+        over = f" in {processes} parts" if split else ""
+        print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors "
+              f"({len(entries)}, {rows.shape[1]}){over}{searched}")
     return 0
 
 
-def write_index(index: Path, identity: dict, entries: list, descriptors: np.ndarray, generation: int,
-                projection: Projection | None = None, approximate: IndexSettings = IndexSettings()) -> None:
-    """Writes the descriptors (and the projection, and an approximate index over them) to new files, then
-    index.json (naming them) by an atomic rename: a build stopped at any point leaves the old index or the new one,
-    never a mix. Older descriptors and index files go last."""
+@dataclasses.dataclass(frozen=True)
+class IndexPart:
+    """The rows one process keeps (all of them for an index built by one process): their descriptors, the entry
+    number of each row, and their approximate index file (None: exact search)."""
+
+    descriptors: np.ndarray
+    items: np.ndarray
+    approximate: Path | None
+
+
+def _part_names(generation: int, process: int, processes: int, approximate: IndexSettings) -> dict:
+    """The file names of one process's part of an index's generation (as index.json lists them)."""
+    def named(stem, suffix):
+        return _part_path(Path(f"{stem}-{generation}{suffix}"), process, processes).name
+
+    return {"descriptors": named("descriptors", ".npy"),
+            "items": named("items", ".npy") if processes > 1 else None,
+            "approximate": None if approximate.kind == "exact" else named("approximate", ".safetensors")}
+
+
+def write_part(index: Path, generation: int, descriptors: np.ndarray, items: np.ndarray,
+               approximate: IndexSettings = IndexSettings(), process: int = 0, processes: int = 1) -> None:
+    """Writes one process's part of a new generation of the index (its descriptors, their entry numbers and an
+    approximate index over them) to new files, each atomically; index.json does not name them yet."""
     index.mkdir(parents=True, exist_ok=True)
-    name = f"descriptors-{generation}.npy"
-    descriptors = descriptors.astype(np.float32)
-    _atomic_write(index / name, lambda f: np.save(f, descriptors))
-    meta = {"identity": identity, "entries": entries, "descriptors": name, "generation": generation,
-            "projection": None, "approximate": None}
+    names = _part_names(generation, process, processes, approximate)
+    descriptors = np.asarray(descriptors, np.float32)
+    _atomic_write(index / names["descriptors"], lambda f: np.save(f, descriptors))
+    if names["items"]:
+        _atomic_write(index / names["items"], lambda f: np.save(f, np.asarray(items, np.int64)))
+    if names["approximate"]:
+        ApproximateIndex.build(descriptors, approximate).save(index / names["approximate"])
+
+
+def write_meta(index: Path, identity: dict, entries: list, generation: int, processes: int = 1,
+               approximate: IndexSettings = IndexSettings(), projection: Projection | None = None) -> None:
+    """Writes the projection, then index.json naming every part of the generation, by an atomic rename: a build
+    stopped at any point leaves the old index or the new one, never a mix."""
+    meta = {"identity": identity, "entries": entries, "generation": generation, "projection": None,
+            "parts": [_part_names(generation, p, processes, approximate) for p in range(processes)]}
     if projection is not None:  # the first build's, or the same again on an append
         save_projection(projection, index / PROJECTION_FILE)
         meta["projection"] = PROJECTION_FILE
-    if approximate.kind != "exact":
-        meta["approximate"] = f"approximate-{generation}.safetensors"
-        ApproximateIndex.build(descriptors, approximate).save(index / meta["approximate"])
     _atomic_write(index / INDEX_FILE, lambda f: f.write(json.dumps(meta).encode()))
-    kept = {name, meta["approximate"]}
-    for stale in [*index.glob("descriptors-*.npy"), *index.glob("approximate-*.safetensors"),
-                  index / LEGACY_DESCRIPTORS]:
+
+
+def remove_stale(index: Path) -> None:
+    """Removes the descriptors, entry numbers and approximate indexes index.json no longer names."""
+    kept = {name for part in json.loads((index / INDEX_FILE).read_text())["parts"] for name in part.values()}
+    for stale in [*index.glob("descriptors-*.npy"), *index.glob("items-*.npy"),
+                  *index.glob("approximate-*.safetensors"), index / LEGACY_DESCRIPTORS]:
         if stale.name not in kept and stale.exists():
             stale.unlink()
 
 
-def read_index(index: Path) -> tuple[dict, np.ndarray]:
-    """(index.json's contents, the descriptors memory-mapped); refuses an index whose parts disagree."""
+def write_index(index: Path, identity: dict, entries: list, descriptors: np.ndarray, generation: int,
+                projection: Projection | None = None, approximate: IndexSettings = IndexSettings()) -> None:
+    """An index built by one process: its one part, index.json, then the older files removed."""
+    write_part(index, generation, descriptors, np.arange(len(descriptors)), approximate)
+    write_meta(index, identity, entries, generation, 1, approximate, projection)
+    remove_stale(index)
+
+
+def read_parts(index: Path) -> tuple[dict, list[IndexPart]]:
+    """(index.json's contents, its parts with their descriptors memory-mapped); refuses an index whose parts
+    disagree. An index written before parts names its one descriptors file (and approximate index) itself."""
     meta_path = index / INDEX_FILE
     try:
         meta = json.loads(meta_path.read_text())
-        descriptors_path = index / meta.get("descriptors", LEGACY_DESCRIPTORS)
         entries = meta["entries"]
+        names = meta.get("parts") or [{"descriptors": meta.get("descriptors", LEGACY_DESCRIPTORS), "items": None,
+                                       "approximate": meta.get("approximate")}]
+        parts = [IndexPart(_read_array(index / n["descriptors"], meta_path),
+                           _read_array(index / n["items"], meta_path) if n["items"] else np.arange(len(entries)),
+                           None if n["approximate"] is None else index / n["approximate"]) for n in names]
     except (OSError, ValueError, KeyError, TypeError) as error:
+        if isinstance(error, DatasetError):
+            raise
         raise DatasetError(f"{meta_path}: not a readable place index ({error!r})") from error
+    counts = [len(p.descriptors) for p in parts]
+    numbers = np.sort(np.concatenate([p.items for p in parts]))
+    if (any(p.descriptors.ndim != 2 or len(p.items) != len(p.descriptors) for p in parts)
+            or not np.array_equal(numbers, np.arange(len(entries)))):
+        each = f" ({' + '.join(map(str, counts))} in its {len(parts)} parts)" if len(parts) > 1 else ""
+        raise DatasetError(f"{index}: holds {sum(counts)} descriptors{each} but {INDEX_FILE} lists {len(entries)} "
+                           "items; the index is damaged, build it again")
+    return meta, parts
+
+
+def _read_array(path: Path, meta_path: Path) -> np.ndarray:
     try:
-        descriptors = np.load(descriptors_path, mmap_mode="r")
+        return np.load(path, mmap_mode="r")
     except (OSError, ValueError) as error:
-        raise DatasetError(f"{descriptors_path}: the descriptors of {meta_path} cannot be read ({error})") from error
-    if descriptors.ndim != 2 or len(descriptors) != len(entries):
-        raise DatasetError(f"{index}: {descriptors_path.name} holds {descriptors.shape[0]} descriptors but "
-                           f"{INDEX_FILE} lists {len(entries)} items; the index is damaged, build it again")
-    return meta, descriptors
+        raise DatasetError(f"{path}: a part of {meta_path} cannot be read ({error})") from error
+
+
+def read_index(index: Path) -> tuple[dict, np.ndarray]:
+    """(index.json's contents, every descriptor in entry order: memory-mapped when one process built the index)."""
+    meta, parts = read_parts(index)
+    if len(parts) == 1:
+        return meta, parts[0].descriptors
+    whole = np.zeros((len(meta["entries"]), parts[0].descriptors.shape[1]), np.float32)
+    for part in parts:
+        whole[part.items] = part.descriptors
+    return meta, whole
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -284,26 +390,51 @@ def _atomic_write(path: Path, write) -> None:
     os.replace(staging, path)
 
 
+def _search_parts(descriptors: np.ndarray, parts: list[IndexPart], total: int, k: int, args):
+    """(distances, entry numbers) of the k nearest entries: with several processes each searches its own part and
+    the lists are merged over processes; one process searches every part and merges them itself."""
+    import jax
+
+    split = jax.process_count() > 1
+    if split and jax.process_count() != len(parts):
+        raise ValueError(f"{args.index}: built by {len(parts)} processes; query it with as many, or with one "
+                         f"(this query runs on {jax.process_count()})")
+
+    def searcher(part):
+        if part.approximate is None:
+            return search
+        approximate = ApproximateIndex.load(part.approximate)
+        return lambda queries, rows, k: approximate.search(queries, k, nprobe=args.nprobe, ef_search=args.ef_search)
+
+    own = [parts[jax.process_index()]] if split else parts
+    found = [search_shards(descriptors, DatabaseShard(p.descriptors, p.items, total, split), k, searcher(p))
+             for p in own]
+    if len(found) == 1:
+        return found[0]
+    return merge_lists(np.stack([d for d, _ in found]), np.stack([i for _, i in found]), k)
+
+
 def query(args) -> int:
+    import jax
+
     from unipr3d_jax import load_unipr3d
 
+    lead = jax.process_index() == 0
     index = Path(args.index)
-    meta, database = read_index(index)
+    meta, parts = read_parts(index)
     identity = meta["identity"]
     model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"])
     if model_identity(model, variables) != identity["model"]:
-        print(f"error: {index} was built by another model; query it with the same checkpoint", file=sys.stderr)
-        return 1
-    frames = list_frames(Path(args.images), Path(args.visualize or index) / "query_frames", args.video_stride)
+        raise ValueError(f"{index} was built by another model; query it with the same checkpoint")
+    frames = together(lambda: list_frames(Path(args.images), Path(args.visualize or index) / "query_frames",
+                                          args.video_stride, write=lead), jax.process_count() > 1)
     items = make_items(frames, identity["sequence_length"])
     projection = load_projection(index / meta["projection"]) if meta.get("projection") else None
     descriptors, _ = describe(model, variables, items, identity["size"], args.batch_size, projection=projection)
-    k = min(args.top_k, len(database))
-    if meta.get("approximate"):
-        distances, neighbours = ApproximateIndex.load(index / meta["approximate"]).search(
-            descriptors, k, nprobe=args.nprobe, ef_search=args.ef_search)
-    else:
-        distances, neighbours = search(descriptors, database, k)
+    total = len(meta["entries"])
+    distances, neighbours = _search_parts(descriptors, parts, total, min(args.top_k, total), args)
+    if not lead:
+        return 0
     positions = positions_of(frames, args.positions)
     for q, item in enumerate(items):
         print(f"{item[0]}:")
@@ -321,6 +452,22 @@ def query(args) -> int:
             write_match_grid(Path(args.visualize) / f"{Path(item[0]).stem}_matches.jpg", item[0],
                              [m["item"][0] for m in matches], correct)
     return 0
+
+
+def _join_processes(args) -> None:
+    """jax.distributed over the processes the flags name (nothing for one)."""
+    from ml_collections import ConfigDict
+
+    from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS, initialize_distributed
+
+    if args.num_processes == 1:
+        return
+    if not args.coordinator_address or not 0 <= args.process_id < args.num_processes:
+        raise ValueError(f"--num-processes {args.num_processes}: needs --coordinator-address host:port and a "
+                         f"--process-id in 0..{args.num_processes - 1} (got {args.coordinator_address!r}, "
+                         f"{args.process_id})")
+    initialize_distributed(ConfigDict(dict(DISTRIBUTED_DEFAULTS, enabled=True, num_processes=args.num_processes,
+                                           coordinator_address=args.coordinator_address, process_id=args.process_id)))
 
 
 def main(argv=None) -> int:
@@ -356,8 +503,13 @@ def main(argv=None) -> int:
             sub.add_argument("--ef-search", type=positive_int, help="HNSW candidates kept (default: the build's)")
             sub.add_argument("--visualize", help="folder for one image grid per query")
             sub.add_argument("--radius", type=positive_float, default=25.0, help="metres for a green border")
+        several = sub.add_argument_group("several processes (one command each, over one shared index folder)")
+        several.add_argument("--num-processes", type=positive_int, default=1)
+        several.add_argument("--process-id", type=int, default=0, help="this process's number, 0 to N - 1")
+        several.add_argument("--coordinator-address", default="", help="host:port of process 0 (jax.distributed)")
     args = parser.parse_args(argv)
     try:
+        _join_processes(args)
         return build(args) if args.command == "build" else query(args)
     except (ValueError, OSError) as error:  # DatasetError included: bad images, positions, videos or indexes
         print(f"error: {error}", file=sys.stderr)

@@ -189,15 +189,20 @@ class ProjectionSettings:
             found.append(f"projection.fit: 'database' or a .npy file of descriptors, got {self.fit!r}")
         return found
 
+    @property
+    def fits_database(self) -> bool:
+        return bool(self.dim) and not self.file and self.fit == "database"
+
     def projection(self, database, chunk_size: int = 4096) -> Projection | None:
-        """The projection these settings ask for (None for the full descriptors); `database` is the sample for
-        fit="database"."""
+        """The projection these settings ask for (None for the full descriptors); `database` (its rows, or their
+        `Moments`) is the sample for fit="database"."""
         if self.file:
             return load_projection(self.file)
         if not self.dim:
             return None
         sample = database if self.fit == "database" else _descriptor_file(Path(self.fit))
-        return fit_projection(moments_of(sample, chunk_size), self.dim, self.whiten, self.normalize)
+        moments = sample if isinstance(sample, Moments) else moments_of(sample, chunk_size)
+        return fit_projection(moments, self.dim, self.whiten, self.normalize)
 
 
 def _descriptor_file(path: Path) -> np.ndarray:

@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from unipr3d_jax.retrieval.projection import Moments, Projection, ProjectionSettings, moments_of
 from unipr3d_jax.retrieval.store import read_chunks
 
 # Global indices travel as int32 (JAX's default integer): room for 2**31 - 1 database rows.
@@ -64,6 +65,67 @@ def _gathered(local: np.ndarray) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(local))
+
+
+def from_process_zero(rows: np.ndarray | None, shape, dtype=np.float32) -> np.ndarray:
+    """Process 0's `rows` on every process (the others pass None)."""
+    from jax.experimental import multihost_utils
+
+    local = np.asarray(rows, dtype) if jax.process_index() == 0 else np.zeros(shape, dtype)
+    return np.asarray(multihost_utils.broadcast_one_to_all(local))
+
+
+def shard_projection(settings: ProjectionSettings, shard: DatabaseShard) -> Projection | None:
+    """The projection `settings` ask for, on every process: fitted by process 0 (on the moments of the whole
+    database, combined from every process's part, or on the `fit` file) or read there, and sent to the others, so
+    every process projects with the same one."""
+    if not settings.enabled:
+        return None
+    lead = jax.process_index() == 0
+    sample = shard_moments(shard) if settings.fits_database else shard.rows
+    fitted = together(lambda: settings.projection(sample) if lead or not shard.split else None, shard.split)
+    return _projection_from_process_zero(fitted) if shard.split else fitted
+
+
+def _projection_from_process_zero(projection: Projection | None) -> Projection:
+    lead = jax.process_index() == 0
+    dim, input_dim = (int(n) for n in from_process_zero(
+        np.array(projection.components.shape) if lead else None, (2,), np.int32))
+    arrays = [from_process_zero(getattr(projection, name) if lead else None, shape, dtype)
+              for name, shape, dtype in (("mean", (input_dim,), np.float32),
+                                         ("components", (dim, input_dim), np.float32),
+                                         ("variances", (dim,), np.float64))]
+    flags = from_process_zero(np.array([projection.whiten, projection.normalize, projection.samples]) if lead
+                              else None, (3,), np.int32)
+    return Projection(*arrays, whiten=bool(flags[0]), normalize=bool(flags[1]), samples=int(flags[2]))
+
+
+def shard_moments(shard: DatabaseShard, chunk_size: int = 4096) -> Moments:
+    """The moments of the whole database on every process: each process's rows streamed, then, with a split
+    database, the processes' moments combined (count-weighted mean; scatter = the parts' scatters plus each part's
+    count times the outer product of its mean's deviation), the scatter gathered a block of rows at a time."""
+    local = together(lambda: moments_of(shard.rows, chunk_size), shard.split)
+    if not shard.split:
+        return local
+    counts = _gathered(np.array([local.count], np.int32)).ravel().astype(np.float64)
+    means = _gathered_float64(local.mean)
+    merged = Moments(shard.dim)
+    merged.count = int(counts.sum())
+    merged.mean = (counts[:, None] * means).sum(axis=0) / max(merged.count, 1)
+    deviations = means - merged.mean
+    block = max(1, (256 << 20) // (8 * shard.dim * len(counts)))
+    for start in range(0, shard.dim, block):
+        rows = slice(start, start + block)
+        merged.scatter[rows] = (_gathered_float64(local.scatter[rows]).sum(axis=0)
+                                + np.einsum("p,pi,pj->ij", counts, deviations[:, rows], deviations))
+    return merged
+
+
+def _gathered_float64(local: np.ndarray) -> np.ndarray:
+    """`_gathered` of a float64 array, bit for bit (sent as pairs of 32-bit words: JAX would round to float32)."""
+    local = np.ascontiguousarray(local, np.float64)
+    words = _gathered(local.view(np.uint32))
+    return words.view(np.float64).reshape(len(words), *local.shape)
 
 
 def together(work: Callable, split: bool):
