@@ -14,14 +14,20 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(PY) -m unipr3d_jax.demo --workdir runs/demo
 
+# Compiling is most of the suite's time: the test runs keep their compiled programs in .cache/ for the next run (a
+# clean clone, as CI's, starts empty), in a folder per processor, since JAX's cache key names the program, the
+# versions and XLA's flags but not the CPU.
+CPU_KEY := $(shell grep -m2 -E '^(model name|flags)' /proc/cpuinfo 2>/dev/null | sha1sum | cut -c1-12)
+KEPT_PROGRAMS := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.cache/jax-tests/$(CPU_KEY)
+
 # The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(KEPT_PROGRAMS) $(PY) -m pytest -q -n 2 --dist loadfile
 	$(MAKE) --no-print-directory test-other-cpu
 
 # Everything but the tests marked slow: the edit-test loop (docs/development.md gives its time on each machine).
 test-fast: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(KEPT_PROGRAMS) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 # The fixtures, the parity, the model directory, the export and the equivalences with XLA's code for another
 # instruction set (AVX by default; OTHER_ISA=SSE4_2 for the oldest): results must not depend on the processor.
@@ -31,7 +37,7 @@ NUMERICAL_TESTS := tests/test_backbone_parity.py tests/test_unipr3d_parity.py te
 	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py \
 	tests/test_projection.py tests/test_sharded_search.py tests/test_approximate.py
 test-other-cpu: $(VENV)/.installed
-	XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" $(NUMERICAL_TESTS)
+	$(KEPT_PROGRAMS) XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" $(NUMERICAL_TESTS)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --preset tiny --image-size 70x98 --frames 3 --batch-size 2 --repeats 10
@@ -48,4 +54,4 @@ tables: $(VENV)/.installed
 	$(PY) benchmarks/tables.py
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs .cache

@@ -9,6 +9,7 @@ if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
 # One compilation cache for the whole run, inherited by the test workers, the training subprocesses and the notebook
 # kernels: the same tiny programs compiled again elsewhere are read back instead (compiles dominate the suite).
+# The Makefile's test targets name a folder kept between runs instead.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="unipr3d-jax-test-cache-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)

@@ -80,8 +80,9 @@ def test_first_frame_gets_its_own_token_slot(backbone):
     """A sequence's anchor differs from the same image placed later: slot 0 vs slot 1 of the learned tokens."""
     model, variables = backbone
     a, b = _images(1, 1, seed=1), _images(1, 1, seed=2)
-    ab = model.apply(variables, np.concatenate([a, b], axis=1))["layers"][0, 0]
-    ba = model.apply(variables, np.concatenate([b, a], axis=1))["layers"][0, 0]
+    apply = jax.jit(model.apply)  # one program for both orders
+    ab = apply(variables, np.concatenate([a, b], axis=1))["layers"][0, 0]
+    ba = apply(variables, np.concatenate([b, a], axis=1))["layers"][0, 0]
     assert np.abs(ab[0] - ba[1]).max() > 1e-2
 
 

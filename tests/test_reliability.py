@@ -281,6 +281,11 @@ def test_place_search_arguments_are_checked_where_they_are_parsed(tmp_path, caps
             place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), *bad])
         assert exit_code.value.code == 2
         assert f"argument {bad[0]}: expected a positive integer" in capsys.readouterr().err
+    for bad in (["--num-processes", "2"], ["--num-processes", "2", "--coordinator-address", "localhost:1234",
+                                           "--process-id", "2"]):
+        assert place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), *bad]) == 1
+        assert "--num-processes 2: needs --coordinator-address host:port and a --process-id in 0..1" in (
+            capsys.readouterr().err)
 
 
 def test_bad_positions_are_refused_naming_the_row(tmp_path):
