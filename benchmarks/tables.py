@@ -123,8 +123,8 @@ TABLES = {
         "neighbour slots unlike one process's", "queries with other neighbour sets", "largest distance difference"],
         each(lambda r: [r["processes"], r["process"], f"{r['database']:,}", f"{r['rows']:,}",
                         f"{r['store_mib']:,.0f} MiB", f"{r['peak_rss_mib']:,.0f} MiB", seconds(r["search_s"]),
-                        f"{r['differing_slots']} of {r['slots']:,}", r["queries_with_other_sets"],
-                        f"{r['max_distance_difference']:.1e}"])),
+                        *([f"{r['differing_slots']} of {r['slots']:,}", r["queries_with_other_sets"],
+                           f"{r['max_distance_difference']:.1e}"] if r["processes"] > 1 else ["reference"] * 3)])),
     "convert-memory": (["convert_memory_safetensors", "convert_memory_pt"], [
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
