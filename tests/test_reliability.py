@@ -286,6 +286,10 @@ def test_place_search_arguments_are_checked_where_they_are_parsed(tmp_path, caps
         assert place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), *bad]) == 1
         assert "--num-processes 2: needs --coordinator-address host:port and a --process-id in 0..1" in (
             capsys.readouterr().err)
+    assert place_index_main(["query", "--images", str(tmp_path), "--index", str(tmp_path), "--num-processes", "2",
+                             "--coordinator-address", "localhost:notaport"]) == 1
+    assert "error: --coordinator-address: expected host:port with a port in 1-65535, got 'localhost:notaport'" in (
+        capsys.readouterr().err)
 
 
 def test_bad_positions_are_refused_naming_the_row(tmp_path):

@@ -458,7 +458,7 @@ def _join_processes(args) -> None:
     """jax.distributed over the processes the flags name (nothing for one)."""
     from ml_collections import ConfigDict
 
-    from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS, initialize_distributed
+    from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS, check_coordinator_address, initialize_distributed
 
     if args.num_processes == 1:
         return
@@ -466,6 +466,7 @@ def _join_processes(args) -> None:
         raise ValueError(f"--num-processes {args.num_processes}: needs --coordinator-address host:port and a "
                          f"--process-id in 0..{args.num_processes - 1} (got {args.coordinator_address!r}, "
                          f"{args.process_id})")
+    check_coordinator_address(args.coordinator_address, "--coordinator-address")
     initialize_distributed(ConfigDict(dict(DISTRIBUTED_DEFAULTS, enabled=True, num_processes=args.num_processes,
                                            coordinator_address=args.coordinator_address, process_id=args.process_id)))
 

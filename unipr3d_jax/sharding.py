@@ -116,11 +116,11 @@ def initialize_distributed(settings) -> None:
         watchdog.cancel()
 
 
-def check_coordinator_address(address: str) -> None:
+def check_coordinator_address(address: str, name: str = "config.distributed.coordinator_address") -> None:
+    """Raises naming the setting `name` unless `address` is host:port."""
     host, colon, port = address.rpartition(":")
     if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"config.distributed.coordinator_address: expected host:port with a port in 1-65535, got "
-                         f"{address!r}")
+        raise ValueError(f"{name}: expected host:port with a port in 1-65535, got {address!r}")
 
 
 def _not_joined(settings, timeout: int) -> None:
