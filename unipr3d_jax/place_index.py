@@ -182,8 +182,8 @@ def build(args) -> int:
 
     lock = FolderLock(Path(args.index), BUILD_LOCK, "a running place index build",
                       "wait for it to finish, then build again to append")
-    together(lambda: lock.acquire() if jax.process_index() == 0 else None, jax.process_count() > 1)
     try:
+        together(lambda: lock.acquire() if jax.process_index() == 0 else None, jax.process_count() > 1)
         return _build(args)
     finally:
         lock.release()
@@ -349,9 +349,9 @@ def read_parts(index: Path) -> tuple[dict, list[IndexPart]]:
         parts = [IndexPart(_read_array(index / n["descriptors"], meta_path),
                            _read_array(index / n["items"], meta_path) if n["items"] else np.arange(len(entries)),
                            None if n["approximate"] is None else index / n["approximate"]) for n in names]
+    except DatasetError:  # a part that cannot be read, named already
+        raise
     except (OSError, ValueError, KeyError, TypeError) as error:
-        if isinstance(error, DatasetError):
-            raise
         raise DatasetError(f"{meta_path}: not a readable place index ({error!r})") from error
     counts = [len(p.descriptors) for p in parts]
     numbers = np.sort(np.concatenate([p.items for p in parts]))

@@ -59,20 +59,31 @@ def owned_items(num_items: int, batch_size: int, rows: slice) -> np.ndarray:
 
 
 def _gathered(local: np.ndarray) -> np.ndarray:
-    """(processes, ...) of every process's `local` (one process: just it)."""
+    """(processes, ...) of every process's `local` (one process: just it), bit for bit."""
+    local = np.ascontiguousarray(local)
     if jax.process_count() == 1:
         return local[None]
     from jax.experimental import multihost_utils
 
-    return np.asarray(multihost_utils.process_allgather(local))
+    gathered = np.asarray(multihost_utils.process_allgather(_as_words(local)))
+    return _from_words(gathered, local, (len(gathered), *local.shape))
+
+
+def _as_words(local: np.ndarray) -> np.ndarray:
+    """64-bit values as pairs of 32-bit words, which JAX (without x64) sends unchanged instead of rounding them."""
+    return local.view(np.uint32) if local.dtype.itemsize == 8 else local
+
+
+def _from_words(sent: np.ndarray, like: np.ndarray, shape) -> np.ndarray:
+    return sent.view(like.dtype).reshape(shape) if like.dtype.itemsize == 8 else sent
 
 
 def from_process_zero(rows: np.ndarray | None, shape, dtype=np.float32) -> np.ndarray:
     """Process 0's `rows` on every process (the others pass None)."""
     from jax.experimental import multihost_utils
 
-    local = np.asarray(rows, dtype) if jax.process_index() == 0 else np.zeros(shape, dtype)
-    return np.asarray(multihost_utils.broadcast_one_to_all(local))
+    local = np.ascontiguousarray(rows if jax.process_index() == 0 else np.zeros(shape), dtype)
+    return _from_words(np.asarray(multihost_utils.broadcast_one_to_all(_as_words(local))), local, local.shape)
 
 
 def shard_projection(settings: ProjectionSettings, shard: DatabaseShard) -> Projection | None:
@@ -108,7 +119,7 @@ def shard_moments(shard: DatabaseShard, chunk_size: int = 4096) -> Moments:
     if not shard.split:
         return local
     counts = _gathered(np.array([local.count], np.int32)).ravel().astype(np.float64)
-    means = _gathered_float64(local.mean)
+    means = _gathered(local.mean)
     merged = Moments(shard.dim)
     merged.count = int(counts.sum())
     merged.mean = (counts[:, None] * means).sum(axis=0) / max(merged.count, 1)
@@ -116,16 +127,9 @@ def shard_moments(shard: DatabaseShard, chunk_size: int = 4096) -> Moments:
     block = max(1, (256 << 20) // (8 * shard.dim * len(counts)))
     for start in range(0, shard.dim, block):
         rows = slice(start, start + block)
-        merged.scatter[rows] = (_gathered_float64(local.scatter[rows]).sum(axis=0)
+        merged.scatter[rows] = (_gathered(local.scatter[rows]).sum(axis=0)
                                 + np.einsum("p,pi,pj->ij", counts, deviations[:, rows], deviations))
     return merged
-
-
-def _gathered_float64(local: np.ndarray) -> np.ndarray:
-    """`_gathered` of a float64 array, bit for bit (sent as pairs of 32-bit words: JAX would round to float32)."""
-    local = np.ascontiguousarray(local, np.float64)
-    words = _gathered(local.view(np.uint32))
-    return words.view(np.float64).reshape(len(words), *local.shape)
 
 
 def together(work: Callable, split: bool):
