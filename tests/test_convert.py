@@ -55,8 +55,8 @@ def test_converted_directory_matches_in_memory_conversion(converted, fixtures_di
     model_file, variables_file = load_backbone(fixtures_dir / "vggt_tiny.safetensors")
     assert model_dir.config == model_file.config
     images = np.random.default_rng(0).uniform(size=(1, 2, 28, 42, 3)).astype(np.float32)
-    np.testing.assert_array_equal(model_dir.apply(variables_dir, images)["layers"],
-                                  model_file.apply(variables_file, images)["layers"])
+    forward = jax.jit(model_dir.apply)  # one program for both: the same configs
+    np.testing.assert_array_equal(forward(variables_dir, images)["layers"], forward(variables_file, images)["layers"])
 
 
 def test_report_and_config(converted, tiny_tensors):

@@ -2,12 +2,14 @@
 loss to fall and the recall to rise, which a trainer that does not learn would not give."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from unipr3d_jax.demo import main as demo_main
+from jax_processes import jax_process_env
 from unipr3d_jax.training.metrics_log import read_metrics
 
 pytestmark = pytest.mark.slow
@@ -15,7 +17,7 @@ pytestmark = pytest.mark.slow
 DEMO_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "demo.py"
 
 
-def test_demo_evaluates_trains_and_evaluates(tmp_path, capsys):
+def test_demo_evaluates_trains_and_evaluates(tmp_path):
     config = tmp_path / "short_demo.py"
     config.write_text(f"""
 from unipr3d_jax.config_files import load_config_file
@@ -26,13 +28,16 @@ def get_config():
     c.max_steps, c.checkpoint.every_steps, c.log_every_steps = 30, 10, 1
     c.data.cities = c.data.cities[:3]
     c.mining.pool_size = 16
-    c.mesh.devices = 4  # of the 8 simulated ones: the batch of 4 split 4 ways
+    c.mesh.devices = 4  # the batch of 4 split 4 ways
     return c
 """)
     workdir = tmp_path / "demo"
-    assert demo_main(["--config", str(config), "--workdir", str(workdir), "--train-frames", "16", "--val-frames", "24",
-                      "--workers", "1"]) == 0
-    out = capsys.readouterr().out
+    # At XLA's default optimisation level: 30 training steps and four evaluations pay for its longer compile.
+    finished = subprocess.run([sys.executable, "-m", "unipr3d_jax.demo", "--config", str(config), "--workdir",
+                               str(workdir), "--train-frames", "16", "--val-frames", "24", "--workers", "1"],
+                              env=jax_process_env(4, fast_compile=False), capture_output=True, text=True, timeout=900)
+    assert finished.returncode == 0, finished.stderr[-3000:]
+    out = finished.stdout
     assert "| sequence of 5 | untrained |" in out and "| single frame | trained |" in out
     results = json.loads((workdir / "results.json").read_text())
     for table in ("before", "after"):

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import torch
@@ -37,7 +38,8 @@ def test_the_readme_describes_images_as_written(tmp_path, fixtures_dir, monkeypa
     namespace = {"images": images}
     exec(snippet, namespace)
     model, variables = load_unipr3d(tmp_path / "unipr3d_multiframe.ckpt")
-    np.testing.assert_allclose(namespace["descriptors"], model.apply(variables, images), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(namespace["descriptors"], jax.jit(model.apply)(variables, images), rtol=0,
+                               atol=1e-6)
     assert namespace["descriptors"].shape == (2, model.config.descriptor_dim)
 
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from numerics import FLOAT32_ATOL, assert_same_neighbours
@@ -107,7 +108,7 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
 
     def describe(items):
         images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
-        return np.asarray(model.apply(variables, images))
+        return np.asarray(jax.jit(model.apply)(variables, images))
 
     assert stored["num_database"] == 10 and stored["num_queries"] == 4 and stored["descriptor_dim"] == 352
     database = describe(places.database)  # by another program than eval.py's
@@ -245,7 +246,7 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
 
     def describe(items):  # each item is a 5-frame sequence, anchor first
         images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
-        return np.asarray(model.apply(variables, images))
+        return np.asarray(jax.jit(model.apply)(variables, images))
 
     assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
     _check_against_brute_force(tmp_path / "o", "msls_val_seq", stored, describe(places.database),

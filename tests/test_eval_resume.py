@@ -3,7 +3,6 @@ world with sequences) and run again: it continues from its records, describes fe
 results of a run never killed (same program, same machine); changed settings are refused naming them."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,13 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jax_processes import jax_process_env
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import write_msls
 
 REPO = Path(__file__).parent.parent
 SIZE = (70, 112)
 NAME = "msls_val_seq"
-ONE_DEVICE = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # batches of 1: many batches per pass
+ONE_DEVICE = jax_process_env()  # batches of 1: many batches per pass
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,7 @@ def test_stablehlo_export_runs_without_the_model_code(tiny_model, tmp_path, caps
     images = np.random.default_rng(5).uniform(size=(2, 3, 42, 56, 3)).astype(np.float32)
     np.save(tmp_path / "images.npy", images)
     with jax.default_matmul_precision("highest"):
-        expected = np.asarray(model.apply(variables, images))
+        expected = np.asarray(jax.jit(model.apply)(variables, images))
     script = textwrap.dedent(f"""
         import sys, jax, numpy as np, safetensors.numpy
         exported = jax.export.deserialize(bytearray(open({str(out / "program.bin")!r}, "rb").read()))

@@ -1,5 +1,6 @@
 """The image-file entry point `python -m unipr3d_jax.extract`."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -24,7 +25,7 @@ def test_sequence_features_equal_a_direct_forward(tmp_path, fixtures_dir):
     frames = np.stack([load_image(p, (28, 42)) for p in paths])
     assert frames.min() >= 0 and frames.max() <= 1 and frames.std() > 0.1
     model, variables = load_backbone(checkpoint)
-    direct = model.apply(variables, frames[None], return_layers="all")
+    direct = jax.jit(model.apply, static_argnames="return_layers")(variables, frames[None], return_layers="all")
     assert saved["layers"].shape == (2, 1, 3, 5 + 6, 128)
     np.testing.assert_allclose(saved["layers"], direct["layers"], atol=1e-5)
     np.testing.assert_allclose(saved["dino_cls"], direct["dino_cls"], atol=1e-5)

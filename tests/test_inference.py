@@ -40,7 +40,8 @@ class Frames:
 
 
 def _direct(model, variables, frames: Frames, items) -> np.ndarray:
-    return np.asarray(model.apply(variables, np.stack([np.stack([frames.frames[k] for k in i]) for i in items])))
+    images = np.stack([np.stack([frames.frames[k] for k in i]) for i in items])
+    return np.asarray(jax.jit(model.apply)(variables, images))
 
 
 def _windows(traversals, length=5):

@@ -4,7 +4,6 @@ devices: on sequences of 5, so the frame cache runs with each process loading it
 keeps and searches only the database rows it described, and resumes its own part."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 from fakes.network import free_port
+from jax_processes import jax_process_env
 from numerics import FLOAT32_ATOL, assert_same_neighbours
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.msls import VAL_CITIES, msls_places
@@ -39,8 +39,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
     write_msls(tmp_path / "data" / "msls", cities=("cph", "sf"), frames=10, spacing=6.0, sequence_length=10,
                size_hw=SIZE)
-    one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
-                           JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
+    one_device_each = jax_process_env(1, JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     address = f"localhost:{free_port()}"
     hosts = [subprocess.Popen(_eval(checkpoint, tmp_path / "data", tmp_path / "two_processes",
                                     "--config.distributed.enabled=True",
@@ -48,7 +47,7 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
                                     "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}"),
                               cwd=REPO, env=one_device_each, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(2)]
-    two_devices = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    two_devices = jax_process_env(2)
     single = subprocess.run(_eval(checkpoint, tmp_path / "data", tmp_path / "one_process"), cwd=REPO, env=two_devices,
                             capture_output=True, text=True, timeout=600, check=False)
     outputs = [h.communicate(timeout=600) for h in hosts]

@@ -4,7 +4,6 @@ grow each part, and a query on two processes (each searching its part, the lists
 process with two devices lists for the index it built alone."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 
 from fakes.network import free_port
+from jax_processes import jax_process_env
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
 from unipr3d_jax.place_index import read_index, read_parts
@@ -23,9 +23,8 @@ from unipr3d_jax.retrieval.sharded import owned_items
 pytestmark = pytest.mark.slow
 
 SIZE = "70x112"
-ONE_DEVICE_EACH = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
-                       JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
-TWO_DEVICES = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+ONE_DEVICE_EACH = jax_process_env(1, JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
+TWO_DEVICES = jax_process_env(2)
 COMPACT = ["--projection-dim", "4", "--index-kind", "ivf_flat", "--nlist", "2"]
 
 

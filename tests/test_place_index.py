@@ -9,9 +9,11 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
+from jax_processes import jax_process_env
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
 from unipr3d_jax.place_index import main, read_index
@@ -135,7 +137,8 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     model, variables = load_unipr3d(root / "model")
     items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)
     size = tuple(int(v) for v in SIZE.split("x"))
-    naive = np.asarray(model.apply(variables, np.stack([[load_image(p, size) for p in item] for item in items])))
+    images = np.stack([[load_image(p, size) for p in item] for item in items])
+    naive = np.asarray(jax.jit(model.apply)(variables, images))
     np.testing.assert_allclose(read_index(index)[1], naive, atol=2e-6, rtol=0)
     other = root / "model_base_only"
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(other), "--dino-num-heads", "4",
@@ -257,7 +260,7 @@ def test_a_killed_build_resumes_to_the_index_of_a_build_never_stopped(setup, tmp
                 str(index), "--checkpoint", str(setup / "model"), "--image-size", SIZE, "--batch-size", "1",
                 "--video-stride", "2", "--sequence-length", str(length)]
 
-    one_device = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # batches of 1: a batch per item
+    one_device = jax_process_env()  # batches of 1: a batch per item
     straight = subprocess.run(command(tmp_path / "straight"), env=one_device, capture_output=True, text=True)
     assert straight.returncode == 0, straight.stderr[-3000:]
     killed = tmp_path / "killed"

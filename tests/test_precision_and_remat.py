@@ -95,10 +95,12 @@ def test_scanned_layer_pairs_compute_what_the_unrolled_ones_do(three_pairs):
         variables, images), atol=1e-6, rtol=0)
     # Every layer's output, and a subset, from the backbone alone.
     backbone = {k: v["aggregator"] for k, v in variables.items()}
-    for layers in ("all", [0, 2]):
-        ours = VGGTBackbone(config.backbone.replace(scan_layers=True)).apply(stack_layers(backbone, 3), images,
-                                                                              return_layers=layers)["layers"]
-        reference = VGGTBackbone(config.backbone).apply(backbone, images, return_layers=layers)["layers"]
+    scanned_backbone = jax.jit(VGGTBackbone(config.backbone.replace(scan_layers=True)).apply,
+                               static_argnames="return_layers")
+    unrolled_backbone = jax.jit(VGGTBackbone(config.backbone).apply, static_argnames="return_layers")
+    for layers in ("all", (0, 2)):
+        ours = scanned_backbone(stack_layers(backbone, 3), images, return_layers=layers)["layers"]
+        reference = unrolled_backbone(backbone, images, return_layers=layers)["layers"]
         np.testing.assert_allclose(ours, reference, atol=1e-6, rtol=0)
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
+from jax_processes import jax_process_env
 from unipr3d_jax import load_backbone, load_unipr3d
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
@@ -51,12 +52,11 @@ def _command(world, workdir, steps):
             "--config.model.backbone.dino_depth=1"]
 
 
-# These runs are compared only with each other: LLVM's lowest optimisation level halves their compile time.
-FAST_COMPILE = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0")
+RUN_ENV = jax_process_env()  # one device; these runs are compared only with each other
 
 
 def _start(world, workdir, steps, **kwargs):
-    return subprocess.Popen(_command(world, workdir, steps), env=FAST_COMPILE, **kwargs)
+    return subprocess.Popen(_command(world, workdir, steps), env=RUN_ENV, **kwargs)
 
 
 def _wait_for_checkpoint(process, directory, step):
@@ -93,7 +93,7 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
     shutil.move(tmp_path / "resumed", tmp_path / "moved" / "resumed")
 
     resumed = subprocess.run(_command(world, tmp_path / "moved" / "resumed", 8), capture_output=True, text=True,
-                             env=FAST_COMPILE)
+                             env=RUN_ENV)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
     output = straight.communicate()[0]
@@ -126,14 +126,14 @@ def small_disk(tmp_path):
 @pytest.mark.slow
 def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(world, tmp_path, small_disk):
     straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    full = subprocess.run(_command(world, small_disk / "run", 8), capture_output=True, text=True, env=FAST_COMPILE)
+    full = subprocess.run(_command(world, small_disk / "run", 8), capture_output=True, text=True, env=RUN_ENV)
     lines = [line for line in full.stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
     assert full.returncode == 2 and len(lines) == 1, full.stderr[-3000:]  # one line: no traceback, no log
     assert lines[0].startswith(f"error: {small_disk / 'run' / 'checkpoints'}: cannot write the checkpoint of step 8 (")
     assert lines[0].endswith("; the earlier checkpoints [4] are intact"), lines[0]
     moved = tmp_path / "bigger_disk" / "run"
     shutil.copytree(small_disk / "run", moved)
-    resumed = subprocess.run(_command(world, moved, 8), capture_output=True, text=True, env=FAST_COMPILE)
+    resumed = subprocess.run(_command(world, moved, 8), capture_output=True, text=True, env=RUN_ENV)
     assert resumed.returncode == 0 and "at step 4" in resumed.stderr, resumed.stderr[-3000:]
     assert straight.wait() == 0
     assert [r["loss"] for r in read_metrics(moved)] == [r["loss"] for r in read_metrics(tmp_path / "straight")]
@@ -147,7 +147,7 @@ def test_a_damaged_latest_checkpoint_is_set_aside_and_the_run_resumes_from_the_o
                                                                                                    tmp_path):
     import shutil
 
-    first = subprocess.run(_command(world, tmp_path, 8), capture_output=True, text=True, env=FAST_COMPILE)
+    first = subprocess.run(_command(world, tmp_path, 8), capture_output=True, text=True, env=RUN_ENV)
     assert first.returncode == 0, first.stderr
     expected = [r["loss"] for r in read_metrics(tmp_path)]
     state = tmp_path / "checkpoints" / "8" / "state"
@@ -156,7 +156,7 @@ def test_a_damaged_latest_checkpoint_is_set_aside_and_the_run_resumes_from_the_o
     # Resumed from the TFDS build of the same folder: the same tuples, so the same losses.
     from_records = [f"--config.data.tfds_dir={world / 'tfds' / 'msls' / '1.0.0'}", "--config.data.source=tfds"]
     again = subprocess.run(_command(world, tmp_path, 8) + from_records, capture_output=True, text=True,
-                           env=FAST_COMPILE)
+                           env=RUN_ENV)
     assert again.returncode == 0, again.stderr
     assert "checkpoint 8 cannot be read" in again.stderr and "8.damaged" in again.stderr
     assert "at step 4" in again.stderr and (tmp_path / "checkpoints" / "8.damaged").is_dir()
@@ -198,7 +198,7 @@ def test_stopped_decoding_workers_end_the_run_with_one_error_line(world, tmp_pat
     with open(log, "w") as stderr:
         run = subprocess.Popen(_command(world, tmp_path / "run", 200) + ["--config.data.workers=2",
                                                                           "--config.data.stall_timeout=30"],
-                               env=FAST_COMPILE, stdout=subprocess.DEVNULL, stderr=stderr)
+                               env=RUN_ENV, stdout=subprocess.DEVNULL, stderr=stderr)
     workers = []
     try:
         _wait_for_checkpoint(run, tmp_path / "run" / "checkpoints", 4)  # batches flow: the workers are up
@@ -291,9 +291,9 @@ def test_single_frame_recipe_trains_only_the_last_blocks_and_heads(world, tmp_pa
 
 def test_released_config_without_data_fails_fast_naming_the_key(tmp_path):
     started = time.monotonic()
-    one_device = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     result = subprocess.run([sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs/seq5.py"),
-                             f"--config.workdir={tmp_path / 'run'}"], capture_output=True, text=True, env=one_device)
+                             f"--config.workdir={tmp_path / 'run'}"], capture_output=True, text=True,
+                            env=jax_process_env())
     assert result.returncode != 0
     assert "config.data.root" in result.stderr and "msls" in result.stderr
     assert time.monotonic() - started < 60

@@ -1,13 +1,13 @@
-"""Two hosts on one machine (about 90 s; the suite runs it through tests/test_multiprocess_training.py): two JAX
-processes, one CPU device each, connected through jax.distributed (gloo), train the tiny recipe with cached mining
-and validation on msls_val_seq (every process describes its share); the losses and the exported parameters must
-equal those of one process with two devices within float32 rounding (the programs differ), and the validation
-recalls must be the same. (tests/test_multiprocess_eval.py checks eval.py the same way.)
+"""Two hosts on one machine (about 100 s on a 2-core AMD EPYC; the suite runs it through
+tests/test_multiprocess_training.py): two JAX processes, one CPU device each, connected through jax.distributed
+(gloo), train the tiny recipe at depth 1 with cached mining and validation on msls_val_seq (every process describes
+its share); the losses and the exported parameters must equal those of one process with two devices within float32
+rounding (the programs differ), and the validation recalls must be the same. (tests/test_multiprocess_eval.py checks
+eval.py the same way.)
 
     .venv/bin/python tests/manual/two_hosts.py SCRATCH_DIR
 """
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +19,7 @@ from flax import traverse_util
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
 from fakes.network import free_port  # noqa: E402
+from jax_processes import jax_process_env  # noqa: E402
 from numerics import FLOAT32_ATOL  # noqa: E402
 
 
@@ -27,7 +28,8 @@ def _command(root: Path, workdir: Path, *extra: str) -> list[str]:
             f"--config.data.root={root}", "--config.data.cities=('trondheim',)", f"--config.workdir={workdir}",
             "--config.max_steps=6", "--config.checkpoint.every_steps=3", "--config.validation.dataset=msls_val_seq",
             f"--config.validation.data_root={root.parent}", "--config.validation.sequence_length=3",
-            "--config.validation.every_steps=3", "--config.mining.pool_size=10", "--config.mining.batch_size=2", *extra]
+            "--config.validation.every_steps=3", "--config.mining.pool_size=10", "--config.mining.batch_size=2",
+            "--config.model.backbone.depth=1", "--config.model.backbone.dino_depth=1", *extra]
 
 
 def main(out: Path) -> int:
@@ -40,8 +42,7 @@ def main(out: Path) -> int:
     if not root.exists():
         write_msls(root, cities=("trondheim", "cph", "sf"), frames=40, spacing=3.0, sequence_length=20,
                    size_hw=(56, 70))
-    one_device_each = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1",
-                           JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
+    one_device_each = jax_process_env(1, JAX_CPU_COLLECTIVES_IMPLEMENTATION="gloo")
     address = f"localhost:{free_port()}"  # one coordinator for both processes
     hosts = [subprocess.Popen(_command(root, out / "two_processes", "--config.distributed.enabled=True",
                                        f"--config.distributed.coordinator_address={address}",
@@ -49,7 +50,7 @@ def main(out: Path) -> int:
                               env=one_device_each) for i in range(2)]
     if any(h.wait() for h in hosts):
         return 1
-    two_devices = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    two_devices = jax_process_env(2)
     if subprocess.run(_command(root, out / "one_process"), env=two_devices).returncode:
         return 1
     losses = [[r["loss"] for r in read_metrics(out / name)] for name in ("two_processes", "one_process")]
