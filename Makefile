@@ -20,14 +20,18 @@ demo: $(VENV)/.installed
 CPU_KEY := $(shell grep -m2 -E '^(model name|flags)' /proc/cpuinfo 2>/dev/null | sha1sum | cut -c1-12)
 KEPT_PROGRAMS := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.cache/jax-tests/$(CPU_KEY)
 
+# The suite compiles at LLVM's lowest optimisation level, which takes a third off its time; XLA's own optimisations,
+# and so the maths, are those users run. The numerical tests run once more at the default level (test-other-cpu).
+SUITE_FLAGS := XLA_FLAGS="$(XLA_FLAGS) --xla_backend_optimization_level=0"
+
 # The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(PY) -m pytest -q -n 2 --dist loadfile
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile
 	$(MAKE) --no-print-directory test-other-cpu
 
 # Everything but the tests marked slow: the edit-test loop (docs/development.md gives its time on each machine).
 test-fast: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 # The fixtures, the parity, the model directory, the export and the equivalences with XLA's code for another
 # instruction set (AVX by default; OTHER_ISA=SSE4_2 for the oldest): results must not depend on the processor.
