@@ -29,19 +29,3 @@ FIXTURES = Path(__file__).parent / "fixtures"
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES
-
-
-# The files that take longest, longest first (measured on a 2-core AMD EPYC): with `--dist loadfile
-# --no-loadscope-reorder` (the Makefile's test targets) xdist hands the files out in collection order, so the two
-# workers end together instead of one running a long one-test file alone at the end (xdist's own order, by number of
-# tests, puts those last).
-SLOWEST_FIRST = ("test_training.py", "test_multiprocess_training.py", "test_export.py", "test_precision_and_remat.py",
-                 "test_demo.py", "test_train_step.py", "test_place_index.py", "test_eval.py",
-                 "test_multiprocess_eval.py", "test_multiprocess_place_index.py", "test_notebooks.py",
-                 "test_unipr3d_properties.py", "test_unipr3d_parity.py", "test_reliability.py", "test_eval_resume.py",
-                 "test_inference.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
