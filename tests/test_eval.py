@@ -106,9 +106,11 @@ def test_eval_cli_end_to_end_with_the_tiny_model(tmp_path, fixtures_dir):
     places = tokyo247(tmp_path / "data" / "tokyo247")
     model, variables = load_unipr3d(checkpoint)
 
+    forward = jax.jit(model.apply)
+
     def describe(items):
         images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
-        return np.asarray(jax.jit(model.apply)(variables, images))
+        return np.asarray(forward(variables, images))
 
     assert stored["num_database"] == 10 and stored["num_queries"] == 4 and stored["descriptor_dim"] == 352
     database = describe(places.database)  # by another program than eval.py's
@@ -244,9 +246,11 @@ def test_eval_on_generated_msls_sequences(tmp_path, fixtures_dir):
     places = msls_places(tmp_path / "data" / "msls", VAL_CITIES, length=5)
     model, variables = load_unipr3d(checkpoint)
 
+    forward = jax.jit(model.apply)
+
     def describe(items):  # each item is a 5-frame sequence, anchor first
         images = np.stack([[load_image(places.root / p, size) for p in item] for item in items])
-        return np.asarray(jax.jit(model.apply)(variables, images))
+        return np.asarray(forward(variables, images))
 
     assert stored["num_database"] == len(places.database) == 8 and stored["num_queries"] == len(places.queries)
     _check_against_brute_force(tmp_path / "o", "msls_val_seq", stored, describe(places.database),
