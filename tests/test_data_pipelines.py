@@ -93,7 +93,7 @@ def _stuck_at_three(i):
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_a_read_that_never_returns_is_an_error_naming_the_setting_and_the_workers(workers):
     iterator = to_iterator(grain.MapDataset.range(60).map(_stuck_at_three), workers=workers, stall_timeout=60,
-                           setting="data.stall_timeout")
+                           setting="config.data.stall_timeout")
     assert [int(next(iterator)["i"]) for _ in range(3)] == [0, 1, 2]  # the workers' start-up takes seconds here
     iterator.timeout = 2
     state = "2 of its 2 worker processes alive" if workers else "read in this process by grain's threads"

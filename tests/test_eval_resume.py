@@ -97,8 +97,8 @@ def test_a_killed_evaluation_resumes_to_the_same_results_and_refuses_other_setti
                            env=ONE_DEVICE, capture_output=True, text=True)
     assert other.returncode == 2
     assert other.stderr.strip().splitlines()[-1] == (
-        f"error: config: {killed / (NAME + '_database.npy')} was described earlier with other settings: image_size, "
-        f"stored_lora (recorded in {killed / (NAME + '_database.npy.progress.json')}); set them back, choose another "
+        f"error: config: {killed / (NAME + '_database.npy')} was described earlier with other inputs or settings: "
+        f"image_size, model_weights_sha256, stored_lora (recorded in {killed / (NAME + '_database.npy.progress.json')}); set them back, choose another "
         "workdir, or pass --config.resume=False to describe again")
     again = subprocess.run(_command(setup, killed, "--config.resume=False"), env=ONE_DEVICE, capture_output=True,
                            text=True)

@@ -15,7 +15,7 @@ from unipr3d_jax.data.synthetic import write_msls
 from unipr3d_jax.evaluation import evaluate_places, score
 from unipr3d_jax.inference import Describer, loaded_batches, plan_batches, plan_frame_cache
 from unipr3d_jax.retrieval import recall_at_k, resident_search, search
-from unipr3d_jax.place_index import make_items
+from unipr3d_jax.place_index.frames import make_items
 from unipr3d_jax.sharding import make_mesh
 
 H, W = 42, 56

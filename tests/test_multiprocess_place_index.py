@@ -17,7 +17,7 @@ from fakes.network import free_port
 from jax_processes import jax_process_env
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
-from unipr3d_jax.place_index import read_index, read_parts
+from unipr3d_jax.place_index.storage import read_index, read_parts
 from unipr3d_jax.retrieval.sharded import owned_items
 
 pytestmark = pytest.mark.slow

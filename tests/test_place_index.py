@@ -16,7 +16,8 @@ import pytest
 from jax_processes import jax_process_env
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import CONDITIONS, Street, render
-from unipr3d_jax.place_index import main, read_index
+from unipr3d_jax.place_index import main
+from unipr3d_jax.place_index.storage import read_index
 
 SIZE = "70x112"
 
@@ -80,7 +81,8 @@ def test_a_compact_index_keeps_its_projection_on_append_and_is_searched_through_
     """PCA fitted on the first build's descriptors (4 of 352 dimensions, whitened), applied to the appended and
     the query images as they are described; the HNSW graph is rebuilt over every item on each build."""
     from unipr3d_jax import load_unipr3d
-    from unipr3d_jax.place_index import describe, list_frames, make_items
+    from unipr3d_jax.place_index.descriptors import describe
+    from unipr3d_jax.place_index.frames import list_frames, make_items
     from unipr3d_jax.retrieval import brute_force_search
     from unipr3d_jax.retrieval.projection import fit_projection, load_projection, moments_of
 
@@ -132,7 +134,7 @@ def test_index_of_another_model_or_length_is_refused(setup, capsys, fixtures_dir
     # Windows reuse each frame's DINOv2 pass; the descriptors are those of describing each window on its own.
     from unipr3d_jax import load_unipr3d
     from unipr3d_jax.data.decode import load_image
-    from unipr3d_jax.place_index import make_items
+    from unipr3d_jax.place_index.frames import make_items
 
     model, variables = load_unipr3d(root / "model")
     items = make_items(sorted((root / "walk1").glob("*.jpg")), 3)
@@ -154,7 +156,7 @@ def test_a_build_while_another_runs_is_refused_and_sequential_builds_keep_every_
     build = ["build", "--index", str(index), "--checkpoint", str(root / "model"), "--image-size", SIZE]
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; "
                                "from unipr3d_jax.folder_lock import FolderLock; "
-                               "from unipr3d_jax.place_index import BUILD_LOCK; "
+                               "from unipr3d_jax.place_index.build import BUILD_LOCK; "
                                "lock = FolderLock(sys.argv[1], BUILD_LOCK, 'a running place index build', ''); "
                                "lock.acquire(); print('held', flush=True); time.sleep(120)", str(index)],
                               stdout=subprocess.PIPE, text=True)  # another process, in the middle of its build
@@ -176,7 +178,7 @@ class _Killed(Exception):
 
 @pytest.mark.parametrize("killed_at", ["descriptors written", "index written", "old descriptors removed"])
 def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, monkeypatch, killed_at):
-    import unipr3d_jax.place_index as place_index
+    import unipr3d_jax.place_index.storage as place_index
 
     identity = {"model": "m"}
     old = np.arange(6, dtype=np.float32).reshape(3, 2)
@@ -208,7 +210,7 @@ def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, 
 
 
 def test_an_index_whose_parts_disagree_is_refused(tmp_path):
-    import unipr3d_jax.place_index as place_index
+    import unipr3d_jax.place_index.storage as place_index
     from unipr3d_jax.data.records import DatasetError
 
     place_index.write_index(tmp_path, {}, [{"item": ["a"]}, {"item": ["b"]}], np.zeros((2, 4), np.float32), 0)
@@ -218,7 +220,7 @@ def test_an_index_whose_parts_disagree_is_refused(tmp_path):
 
 
 def test_positions_come_from_at_format_names_when_no_csv_is_given(tmp_path):
-    from unipr3d_jax.place_index import positions_of
+    from unipr3d_jax.place_index.positions import positions_of
 
     names = [f"@{east}@{north}@33@U" + "@" * 11 + ".jpg" for east, north in (("500.50", "4000.25"), ("510", "4001"))]
     frames = [tmp_path / n for n in names]

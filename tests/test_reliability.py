@@ -294,7 +294,7 @@ def test_place_search_arguments_are_checked_where_they_are_parsed(tmp_path, caps
 
 def test_bad_positions_are_refused_naming_the_row(tmp_path):
     from unipr3d_jax.data.records import DatasetError
-    from unipr3d_jax.place_index import read_positions
+    from unipr3d_jax.place_index.positions import read_positions
 
     (tmp_path / "walk.csv").write_text("\ufeffname,lat,lon\na.jpg,40.44,-79.99\nb.jpg,north,-79.98\n")
     with pytest.raises(DatasetError, match=r"walk.csv: column 'lat' row 1 is 'north', expected a number"):

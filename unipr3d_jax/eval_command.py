@@ -38,6 +38,7 @@ from unipr3d_jax.evaluation import (
     write_prediction_images,
 )
 from unipr3d_jax.inference import Describer
+from unipr3d_jax.provenance import content_digest, weights_fingerprint
 from unipr3d_jax.retrieval import STORE_DTYPES
 from unipr3d_jax.retrieval.approximate import IndexSettings
 from unipr3d_jax.retrieval.projection import ProjectionSettings, load_projection
@@ -70,6 +71,7 @@ def _places(config, name: str, length: int):
 
 
 def _describer(config):
+    """(the Describer of the config's model and projection, what its descriptors depend on: `_resume_settings`)."""
     if not config.checkpoint:
         raise ValueError("set --config.checkpoint (a converted directory or a reference checkpoint), or "
                          "--config.descriptors")
@@ -79,17 +81,18 @@ def _describer(config):
                                     compute_dtype=config.compute_dtype or None)
     # A fitted projection file is applied as the descriptors come out: the stores hold compact descriptors.
     projection = load_projection(config.projection.file) if config.projection.file else None
-    return Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
-                     stall_timeout=config.stall_timeout, projection=projection)
+    describer = Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
+                          stall_timeout=config.stall_timeout, projection=projection)
+    return describer, _resume_settings(config, variables)
 
 
-def _resume_settings(config, name: str, length: int, describer) -> dict:
-    """What a pass's stored descriptors depend on: a rerun with the same workdir continues them only if these
-    match."""
-    return {"checkpoint": str(config.checkpoint), "stored_lora": config.stored_lora,
-            "compute_dtype": config.compute_dtype, "image_size": list(config.image_size), "dataset": name,
-            "sequence_length": length, "batch_size": describer.batch_size,
-            "projection_file": str(config.projection.file)}
+def _resume_settings(config, variables) -> dict:
+    """What the stored descriptors of every pass depend on besides its items: a rerun with the same workdir
+    continues them only if these match. The model and the projection are recorded by content, not by path."""
+    return {"model_weights_sha256": weights_fingerprint(variables), "stored_lora": config.stored_lora,
+            "compute_dtype": config.compute_dtype, "image_size": list(config.image_size),
+            "batch_size": config.batch_size,
+            "projection_file_sha256": content_digest(config.projection.file) if config.projection.file else None}
 
 
 def search_settings(config) -> tuple[SearchSettings, ProjectionSettings]:
@@ -112,7 +115,7 @@ def run(config) -> dict:
         with np.load(config.descriptors) as given:
             precomputed = {"database": given["database"], "queries": given["queries"]}
     else:
-        describer = _describer(config)
+        describer, resume_settings = _describer(config)
     ks, top_k = tuple(config.ks), max(config.top_k, *config.ks)
     search, projection = search_settings(config)
     results, not_drawn = {}, []
@@ -126,7 +129,8 @@ def run(config) -> dict:
             outcome = evaluate_places(describer, places, tuple(config.image_size), ks, top_k, search,
                                       ProjectionSettings() if config.projection.file else projection,
                                       workdir / result_name, np.dtype(config.store_dtype),
-                                      _resume_settings(config, name, length, describer), config.resume)
+                                      dict(resume_settings, dataset=name, sequence_length=length), config.resume,
+                                      {"rounded_batch_size": describer.batch_size})
         if not lead:
             continue
         np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],

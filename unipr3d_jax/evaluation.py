@@ -17,6 +17,7 @@ from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.records import DatasetError, PlaceSet
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.pass_progress import PassProgress
+from unipr3d_jax.provenance import files_digest, items_digest
 from unipr3d_jax.retrieval import recall_at_k
 from unipr3d_jax.retrieval.projection import ProjectionSettings, project_rows, save_projection
 from unipr3d_jax.retrieval.searcher import SearchSettings
@@ -28,14 +29,16 @@ from unipr3d_jax.match_grids import write_match_grid
 def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 10), top_k: int | None = None,
                     search: SearchSettings = SearchSettings(), projection: ProjectionSettings = ProjectionSettings(),
                     store_prefix: Path | None = None, store_dtype=np.float32, resume_settings: dict | None = None,
-                    resume: bool = True) -> dict | None:
+                    resume: bool = True, derived_settings: dict | None = None) -> dict | None:
     """Database pass, query pass, search and Recall@k of one evaluation set; process 0 returns the outcome of
     `score` (the others None). Every process takes part in the passes. `store_prefix`: the descriptors go to the
     memory-mapped files `<prefix>_database.npy` (in `store_dtype`) and `<prefix>_queries.npy` (float32) instead of
     host memory, and with several processes each keeps the database rows it described in its own file
     (`<prefix>_database.process-<i>-of-<n>.npy`) and searches them (`retrieval.sharded`); without, process 0
     searches the gathered database. With `resume_settings` too, each pass records its progress beside its files and
-    continues where an earlier run with those settings stopped (`pass_progress`; `resume=False` starts over).
+    continues where an earlier run with those settings and the same inputs (the resolved root, the ordered items,
+    every image's size and modification time) stopped (`pass_progress`; `resume=False` starts over);
+    `derived_settings` are recorded beside them, not compared.
     Every image is checked to exist first, so a missing one fails before minutes of describing."""
     _check_not_empty(places)
     places.check_files()
@@ -44,7 +47,8 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
     for name, items, dtype in (("database", places.database, store_dtype), ("queries", places.queries, np.float32)):
         path = None if store_prefix is None else store_prefix.with_name(f"{store_prefix.name}_{name}.npy")
         progress = None if path is None or resume_settings is None else PassProgress(
-            path, dict(resume_settings, pass_name=name, store_dtype=np.dtype(dtype).name), resume)
+            path, dict(resume_settings, **_pass_inputs(places.root, items), pass_name=name,
+                       store_dtype=np.dtype(dtype).name), resume, derived_settings)
         descriptors[name] = describer(items, load, desc=f"{places.name} {name}", store_path=path, store_dtype=dtype,
                                       progress=progress, split_store=path is not None and name == "database")
         passes[name] = describer.stats
@@ -61,6 +65,12 @@ def evaluate_places(describer: Describer, places: PlaceSet, size_hw, ks=(1, 5, 1
                               resumed_items=sum(p["resumed"] for p in passes.values()),
                               described_items=sum(p["described"] for p in passes.values()))
     return outcome
+
+
+def _pass_inputs(root: Path, items) -> dict:
+    """What a pass's descriptors are computed from, beside the model and settings (`provenance`)."""
+    return {"data_root": str(Path(root).resolve()), "item_list_sha256": items_digest(items),
+            "image_files_sha256": files_digest(items, root)}
 
 
 def _check_not_empty(places: PlaceSet) -> None:

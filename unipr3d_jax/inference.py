@@ -165,17 +165,19 @@ class Describer:
 
     `batch_size` items run at a time, rounded up to a multiple of the data axis. The variables are laid out on the
     mesh (replicated, or split over its model axis). With `projection` (`retrieval.projection`), the descriptors
-    come out projected. `stats` describes the last pass.
+    come out projected. A batch that takes longer than `stall_timeout` seconds (> 0) to read raises InputStalled
+    naming `stall_setting`. `stats` describes the last pass.
     """
 
     def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0, stall_timeout: float = 0,
-                 projection: Projection | None = None):
+                 projection: Projection | None = None, stall_setting: str = "config.stall_timeout"):
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         if projection is not None and projection.input_dim != model.config.descriptor_dim:
             raise ValueError(f"the projection takes {projection.input_dim}-dimensional descriptors; the model makes "
                              f"{model.config.descriptor_dim}")
         self.model, self.workers, self.stall_timeout, self.projection = model, workers, stall_timeout, projection
+        self.stall_setting = stall_setting
         self.mesh = make_mesh() if mesh is None else mesh
         data = data_axis_size(self.mesh)
         self.batch_size = -(-batch_size // data) * data
@@ -206,10 +208,10 @@ class Describer:
         plan = [] if not remaining else plan_frame_cache(remaining, self.batch_size) if reuse_frames else (
             plan_batches(len(remaining), self.batch_size))
         batches = to_iterator(loaded_batches(plan, remaining, load, self.batch_size, rows), workers=self.workers,
-                              stall_timeout=self.stall_timeout) if plan else iter(())
+                              stall_timeout=self.stall_timeout, setting=self.stall_setting) if plan else iter(())
         kept = (owned_items(len(items), self.batch_size, rows if self._owns(rows) else slice(0, 0)) if split else
                 None)
-        out = _Output(store_path, len(items), self.descriptor_dim, store_dtype, resumed, kept)
+        out = _Output(store_path, len(items), self.descriptor_dim, store_dtype, resumed, kept, progress)
         cache, start = None, time.perf_counter()
         with tqdm(total=len(items) * length, initial=resumed * length, desc=desc, unit="img",
                   disable=jax.process_index() != 0, leave=False) as bar:
@@ -280,18 +282,18 @@ def _checked(items, desc: str) -> tuple[list[tuple[str, ...]], int]:
 
 class _Output:
     """Descriptor rows as they come: kept in host memory, or appended to a memory-mapped store by process 0 (after
-    the `resumed` items an earlier run left there), or, with `kept` (the items this process keeps), appended to
-    this process's own store."""
+    the `resumed` items an earlier run left there, as `progress` proved them), or, with `kept` (the items this
+    process keeps), appended to this process's own store."""
 
-    def __init__(self, store_path, count: int, dim: int, dtype, resumed: int = 0, kept: np.ndarray | None = None):
+    def __init__(self, store_path, count: int, dim: int, dtype, resumed: int = 0, kept: np.ndarray | None = None,
+                 progress: PassProgress | None = None):
         self.in_memory, self.kept = store_path is None, kept
         self.rows: list[np.ndarray] = []
-        if store_path is not None and kept is not None:
-            self.store = DescriptorStore(store_path, len(kept), dim, dtype, int((kept < resumed).sum()))
-        elif store_path is not None and jax.process_index() == 0:
-            self.store = DescriptorStore(store_path, count, dim, dtype, resumed)
-        else:
-            self.store = None
+        self.store = None
+        if store_path is not None and (kept is not None or jax.process_index() == 0):
+            total, rows = (len(kept), int((kept < resumed).sum())) if kept is not None else (count, resumed)
+            digest = None if progress is None else progress.digest_at(resumed, rows)
+            self.store = DescriptorStore(store_path, total, dim, dtype, rows, digest)
         self.count = count
 
     def record(self, progress: PassProgress, done: int) -> None:
@@ -299,7 +301,7 @@ class _Output:
         nothing before."""
         if self.store is not None:
             self.store.flush()
-            progress.record(self.count, done)
+            progress.record(self.count, done, self.store.filled, self.store.digest)
 
     def append(self, rows: np.ndarray) -> None:
         if self.store is not None:

@@ -177,7 +177,7 @@ class InputStalled(RuntimeError):
 
 
 def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0, prefetch: int = 2,
-                stall_timeout: float = 0, setting: str = "stall_timeout"):
+                stall_timeout: float = 0, setting: str = "config.stall_timeout"):
     """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0. With
     `stall_timeout` > 0 seconds, waiting longer than that for one batch raises `InputStalled` naming `setting` and
     the workers' state, instead of waiting for ever."""
@@ -224,8 +224,8 @@ class _Watched:
             alive = sorted(child.pid for child in multiprocessing.active_children())
             state = (f"{len(alive)} of its {self.workers} worker processes alive"
                      + (f" (pids {', '.join(map(str, alive))})" if alive else ""))
-        return (f"no batch came from the input pipeline in {self.timeout:g} s (config.{self.setting}); it is "
-                f"{state}; a worker is stuck or too slow: raise config.{self.setting} (0: wait for ever) if its "
+        return (f"no batch came from the input pipeline in {self.timeout:g} s ({self.setting}); it is "
+                f"{state}; a worker is stuck or too slow: raise {self.setting} (0: wait for ever) if its "
                 "batches are just slow")
 
     def get_state(self):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import mmap
 import os
 from pathlib import Path
@@ -13,19 +14,23 @@ STORE_DTYPES = (np.dtype(np.float32), np.dtype(np.float16))
 
 class DescriptorStore:
     """Descriptors appended batch by batch into a memory-mapped `.npy` file of known final size; with `resumed`
-    rows, the file an earlier run left is continued after them (its shape and dtype must be these)."""
+    rows, the file an earlier run left is continued after them (its shape and dtype must be these, and its size
+    exactly what its header declares: opening a shorter file for update would pad it with zeros). `digest` (a
+    hashlib object) is updated with the stored bytes of every row appended."""
 
-    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32, resumed: int = 0):
+    def __init__(self, path: str | os.PathLike, count: int, dim: int, dtype=np.float32, resumed: int = 0,
+                 digest=None):
         if np.dtype(dtype) not in STORE_DTYPES:
             raise ValueError(f"{path}: descriptors are stored as float32 or float16, not {np.dtype(dtype)} (an "
                              "integer type would round every value to 0)")
-        self.path = Path(path)
+        self.path, self.digest = Path(path), digest
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resumed:
-            self.array = np.lib.format.open_memmap(self.path, mode="r+")
-            if self.array.shape != (count, dim) or self.array.dtype != np.dtype(dtype):
-                raise ValueError(f"{path}: holds {self.array.shape} {self.array.dtype} descriptors, not the "
+            shape, stored_dtype, _ = store_layout(self.path)
+            if shape != (count, dim) or stored_dtype != np.dtype(dtype):
+                raise ValueError(f"{path}: holds {shape} {stored_dtype} descriptors, not the "
                                  f"({count}, {dim}) {np.dtype(dtype)} its progress record describes")
+            self.array = np.lib.format.open_memmap(self.path, mode="r+")
         else:
             self.array = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.dtype(dtype), shape=(count, dim))
         self.filled = resumed
@@ -38,6 +43,8 @@ class DescriptorStore:
         if end > len(self.array):
             raise ValueError(f"{self.path}: {end} rows exceed the declared {len(self.array)}")
         self.array[self.filled:end] = rows
+        if self.digest is not None:
+            self.digest.update(self.array[self.filled:end].tobytes())
         self.filled = end
 
     def close(self) -> np.ndarray:
@@ -47,6 +54,44 @@ class DescriptorStore:
         self.array.flush()
         del self.array
         return np.load(self.path, mmap_mode="r")
+
+
+def store_layout(path: Path) -> tuple[tuple, np.dtype, int]:
+    """(shape, dtype, offset of the first row) of a `.npy` store whose size is exactly what its header declares;
+    ValueError naming the file otherwise."""
+    try:
+        with open(path, "rb") as f:
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                           (2, 0): np.lib.format.read_array_header_2_0}[np.lib.format.read_magic(f)]
+            shape, fortran, dtype = read_header(f)
+            offset = f.tell()
+    except (OSError, ValueError, KeyError) as error:
+        raise ValueError(f"{path}: not a readable descriptor store ({error})") from None
+    expected = offset + int(np.prod(shape)) * dtype.itemsize
+    size = path.stat().st_size
+    if fortran or len(shape) != 2 or size != expected:
+        raise ValueError(f"{path}: {size} bytes where its header declares a {shape} {dtype} store of {expected} "
+                         "bytes (the file was cut short, extended or replaced)")
+    return shape, dtype, offset
+
+
+def prefix_digests(path: Path, rows: list[int]) -> dict:
+    """sha256 objects of the store's first `r` rows for each `r` in `rows` (as `DescriptorStore` digests them),
+    read once in order; ValueError naming the file where it holds fewer rows or is not exactly its declared size."""
+    shape, dtype, offset = store_layout(path)
+    row_bytes = shape[1] * dtype.itemsize
+    if max(rows, default=0) > shape[0]:
+        raise ValueError(f"{path}: holds {shape[0]} rows, fewer than the {max(rows)} its record counts")
+    digest, found, at = hashlib.sha256(), {}, 0
+    with open(path, "rb") as f:
+        f.seek(offset)
+        for target in sorted(set(rows)):
+            while at < target:
+                count = min(target - at, max(1, (1 << 24) // row_bytes))
+                digest.update(f.read(count * row_bytes))
+                at += count
+            found[target] = digest.copy()
+    return found
 
 
 def read_chunks(database, chunk_size: int):

@@ -75,7 +75,7 @@ class TrainingData:
             batches = gsv_batches(self.places, self.images, self.size_hw, self.local_batch, c.images_per_place,
                                   self.seed + epoch, c.augment, c.on_bad_image)
             batches = self._shard(batches)
-        return to_iterator(batches, workers=c.workers, stall_timeout=c.stall_timeout, setting="data.stall_timeout")
+        return to_iterator(batches, workers=c.workers, stall_timeout=c.stall_timeout, setting="config.data.stall_timeout")
 
     def _batched(self, items):
         batches = items.batch(self.local_batch, drop_remainder=True)

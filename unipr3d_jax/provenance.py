@@ -1,0 +1,58 @@
+"""What a stored result was computed from, recorded as what it is rather than by name: input files by path, size
+and modification time, an ordered list of items by its digest, a model by its weights, a small file by its bytes.
+
+A file's identity is one `stat` (no read): about 2 s per million images on a local disk here, more on a network
+mount. An edit that keeps a file's size and its modification time to the nanosecond is not seen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import jax
+import numpy as np
+
+READ_CHUNK = 1 << 24
+
+
+def items_digest(items: Iterable[Sequence[str]]) -> str:
+    """sha256 of the ordered items (each a sequence of file names)."""
+    return hashlib.sha256(json.dumps([list(item) for item in items]).encode()).hexdigest()
+
+
+def files_digest(items: Iterable[Sequence[str]], root: str | os.PathLike = "") -> str:
+    """sha256 of the size and modification time (ns) of every distinct file the items name (under `root`), in the
+    order first named. A missing file raises FileNotFoundError naming it."""
+    digest, seen = hashlib.sha256(), set()
+    for item in items:
+        for name in item:
+            if name in seen:
+                continue
+            seen.add(name)
+            stat = os.stat(Path(root, name))
+            digest.update(f"{name}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
+
+
+def weights_fingerprint(variables) -> str:
+    """sha256 of every array of a variables tree: its key path, dtype, shape and bytes (as stored, before any
+    compute dtype). About 3 s for VGGT-1B's 1.2 G parameters on one core here."""
+    digest = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        array = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{jax.tree_util.keystr(path)}\0{array.dtype.str}\0{array.shape}\n".encode())
+        digest.update(array.view(np.uint8).reshape(-1) if array.size else b"")
+    return digest.hexdigest()
+
+
+def content_digest(path: str | os.PathLike, digest=None) -> str:
+    """The hex digest (sha256 unless another hashlib object is given) of a file's bytes, read in 16 MiB chunks."""
+    digest = hashlib.sha256() if digest is None else digest
+    with open(path, "rb") as f:
+        while chunk := f.read(READ_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
