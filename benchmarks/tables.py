@@ -129,6 +129,9 @@ TABLES = {
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
                    f"{r['peak_rss_GB']:.2f} GB", f"{r['peak_over_checkpoint']:.2f}", f"{r['convert_s']:.0f} s"])),
+    "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
+                   each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
+                                   seconds(r["per_million_images_s"]) if r.get("per_million_images_s") else "-"])),
     "train-step": (["train_step_tiny_56x70_S3"], [
         "compute", "remat", "compile", "step", "images/s", "XLA temp memory"],
         each(lambda r: [r["dtype"], r["remat"], seconds(r["compile_s"]), ms(r["step_ms"]), count(r["images_per_s"]),

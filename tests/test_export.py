@@ -2,14 +2,17 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import jax
 import numpy as np
 import pytest
 
+from jax_processes import jax_process_env
 from unipr3d_jax.config import UniPR3DConfig, preset
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.export import TOLERANCE, main
@@ -110,6 +113,16 @@ def test_a_failed_export_leaves_nothing_and_an_overwrite_replaces_whole(tiny_mod
     assert "No space left on device" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hlo"] and (out / "old.txt").is_file()
     monkeypatch.undo()
+    killed = subprocess.Popen([sys.executable, "-m", "unipr3d_jax.export", str(tiny_model), str(out), "--format",
+                               "stablehlo", "--image-size", "42x56", "--overwrite"], env=jax_process_env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    staging = tmp_path / f".hlo.partial-{killed.pid}"
+    while not staging.exists() and killed.poll() is None:
+        time.sleep(0.005)
+    killed.kill()
+    assert killed.wait() == -signal.SIGKILL and staging.is_dir(), "the export finished before it could be killed"
+    running = tmp_path / f".hlo.partial-{os.getppid()}"  # a running export's: kept
+    running.mkdir()
     assert main([str(tiny_model), str(out), "--format", "stablehlo", "--image-size", "42x56", "--overwrite"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["program.bin", "weights.safetensors"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["hlo"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [running.name, "hlo"]  # the killed export's folder is gone

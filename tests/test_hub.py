@@ -53,7 +53,7 @@ def test_loader_and_converter_read_hf_checkpoints_from_the_offline_cache(tmp_pat
     assert (tmp_path / "converted" / "config.json").is_file()
 
 
-def test_a_damaged_cached_file_is_refused_naming_it_and_a_sound_one_is_hashed_once(tmp_path, fixtures_dir):
+def test_a_cached_file_damaged_with_its_size_and_time_kept_is_refused_naming_it(tmp_path, fixtures_dir):
     blob = _fake_cache(tmp_path / "cache", fixtures_dir)
     script = textwrap.dedent("""
         import sys
@@ -69,11 +69,12 @@ def test_a_damaged_cached_file_is_refused_naming_it_and_a_sound_one_is_hashed_on
                               timeout=120, check=True).stdout
 
     assert load().startswith("path ")
-    markers = list((tmp_path / "xdg" / "unipr3d_jax" / "verified_hub_blobs").iterdir())
-    assert [m.name for m in markers] == [blob.name]
+    before = blob.stat()
     damaged = bytearray(blob.read_bytes())
-    damaged[len(damaged) // 2] ^= 1  # one bit, the size and name unchanged
+    damaged[len(damaged) // 2] ^= 1  # one bit, as bit rot flips it: the size, name and modification time unchanged
     blob.write_bytes(bytes(damaged))
+    os.utime(blob, ns=(before.st_atime_ns, before.st_mtime_ns))
+    assert blob.stat().st_mtime_ns == before.st_mtime_ns and blob.stat().st_size == before.st_size
     assert load().strip() == (f"refused {blob}: the cached copy of model.safetensors of facebook/VGGT-1B is damaged "
                               f"(its sha256 is {hashlib.sha256(damaged).hexdigest()}, not the one its blob is named "
                               "by); delete it to download it again")

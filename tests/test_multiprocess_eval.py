@@ -3,6 +3,7 @@ descriptors (within float32 rounding: the programs differ), neighbours (up to ti
 devices: on sequences of 5, so the frame cache runs with each process loading its share of every chunk. Each process
 keeps and searches only the database rows it described, and resumes its own part."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -83,7 +84,9 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     # As if killed while process 1 had recorded one database batch and process 0 all: both resume from the least.
     record = parts[1].with_name(parts[1].name + ".progress.json")
     assert json.loads(record.read_text())["done"] == count
-    record.write_text(json.dumps(dict(json.loads(record.read_text()), done=4)))
+    written = np.ascontiguousarray(shards[1][:2])  # its rows of the first batch (items 2 and 3)
+    record.write_text(json.dumps(dict(json.loads(record.read_text()), done=4, rows=2,
+                                      rows_sha256=hashlib.sha256(written.tobytes()).hexdigest())))
     store = np.load(parts[1], mmap_mode="r+")
     store[2:] = 0  # what the killed run had not written
     store.flush()
@@ -104,6 +107,18 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path, fixtures_dir
     with np.load(workdir / "msls_val_seq_predictions.npz") as again:
         np.testing.assert_array_equal(again["predictions"], saved[0]["predictions"])
 
+    # The same command on one process with one device: batches of 3 (not rounded up to 4), a setting derived from
+    # the devices, so the whole query store resumes; the database, kept in parts by two processes, is described.
+    alone = subprocess.run(_eval(checkpoint, tmp_path / "data", workdir), cwd=REPO, env=jax_process_env(1),
+                           capture_output=True, text=True, timeout=600, check=False)
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    rerun = json.loads((workdir / "results.json").read_text())["msls_val_seq"]
+    assert rerun["resumed_items"] == results[0]["num_queries"] and rerun["described_items"] == count
+    assert [rerun[f"R@{k}"] for k in (1, 5)] == [results[0][f"R@{k}"] for k in (1, 5)]
+    record = workdir / "msls_val_seq_queries.npy.progress.json"
+    assert json.loads(record.read_text())["derived"] == {"rounded_batch_size": 4}  # as the two processes wrote it
+    (workdir / "msls_val_seq_database.npy").unlink()
+    (workdir / "msls_val_seq_database.npy.progress.json").unlink()
     # Search-time settings reuse the stores: PCA fitted on the whole database (the processes' moments combined), an
     # IVF-Flat index over each process's projected rows (every cell visited, so exact), the lists merged.
     address = f"localhost:{free_port()}"

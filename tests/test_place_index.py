@@ -3,6 +3,7 @@ resumed."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -274,11 +275,96 @@ def test_a_killed_build_resumes_to_the_index_of_a_build_never_stopped(setup, tmp
     kept = _pending_done(killed)
     items = 24 - length + 1
     assert 4 <= kept < items and not (killed / "index.json").exists()
+    if source == "folder":  # a photo written again (the same bytes, a new modification time): described again
+        photo = images / "walk_002.jpg"
+        photo.write_bytes(photo.read_bytes())
     resumed = subprocess.run(command(killed), env=one_device, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert f"{killed}: {items} items ({items} added, {kept} of them described by an interrupted build)" in resumed.stdout
+    if source == "folder":
+        assert (f"{killed / 'pending.npy'}: the unfinished build left there cannot be continued (config: "
+                f"{killed / 'pending.npy'} was described earlier with other inputs or settings: image_files_sha256"
+                in resumed.stderr)
+        assert f"{killed}: {items} items ({items} added), descriptors" in resumed.stdout
+    else:  # the video's frames are extracted again, into files left as they were
+        assert (f"{killed}: {items} items ({items} added, {kept} of them described by an interrupted build)"
+                in resumed.stdout)
     assert not (killed / "pending.npy").exists()
     (meta, got), (expected_meta, expected) = read_index(killed), read_index(tmp_path / "straight")
     assert [e["item"] for e in meta["entries"]] == [
         [p.replace(str(tmp_path / "straight"), str(killed)) for p in e["item"]] for e in expected_meta["entries"]]
     np.testing.assert_array_equal(got, expected)
+
+
+KILL_AFTER_COMMIT = """
+import os, signal, sys
+import unipr3d_jax.place_index.build as build
+from unipr3d_jax.place_index import main
+
+def write_meta(*args, **kwargs):  # index.json replaced, then the process killed before its clean-up
+    real_write_meta(*args, **kwargs)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+real_write_meta, build.write_meta = build.write_meta, write_meta
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow
+def test_a_build_killed_after_its_commit_adds_nothing_twice_and_pending_work_of_other_counts_is_removed(setup,
+                                                                                                      tmp_path):
+    index = tmp_path / "index"
+    build = ["build", "--images", str(setup / "walk1"), "--index", str(index), "--checkpoint", str(setup / "model"),
+             "--image-size", SIZE]
+    killed = subprocess.run([sys.executable, "-c", KILL_AFTER_COMMIT, *build], env=jax_process_env(),
+                            capture_output=True, text=True)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    assert (index / "pending.npy").exists() and len(read_index(index)[0]["entries"]) == 6
+    for name in ("pending.process-0-of-2.npy", "pending.process-0-of-2.npy.progress.json"):
+        (index / name).write_bytes(b"left by a build on two processes")
+    again = subprocess.run([sys.executable, "-m", "unipr3d_jax.place_index", *build], env=jax_process_env(),
+                           capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (f"{index}: removed 2 file(s) of an unfinished build on another number of processes "
+            "(pending.process-0-of-2.npy, pending.process-0-of-2.npy.progress.json); this build on 1 describes its "
+            "items itself") in again.stderr
+    assert again.stdout.strip().splitlines()[-1] == (
+        f"{index}: these 6 items were added by the build stopped after it wrote index.json; nothing added (6 items)")
+    assert sorted(p.name for p in index.iterdir()) == ["build.lock", "descriptors-0.npy", "index.json"]
+    assert main(build) == 0 and len(read_index(index)[0]["entries"]) == 12  # a new build of them appends, as asked
+
+
+@pytest.mark.slow
+def test_a_build_over_a_read_that_never_returns_stops_naming_the_stall_timeout(setup, tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    shutil.copy(setup / "walk1" / "walk1_000.jpg", images / "a.jpg")
+    os.mkfifo(images / "b.jpg")  # opened for reading, it waits for a writer for ever, as a hung network mount does
+    stalled = subprocess.run([sys.executable, "-m", "unipr3d_jax.place_index", "build", "--images", str(images),
+                              "--index", str(tmp_path / "index"), "--checkpoint", str(setup / "model"),
+                              "--image-size", SIZE, "--stall-timeout", "3"], env=jax_process_env(),
+                             capture_output=True, text=True, timeout=300)
+    assert stalled.returncode == 2
+    assert stalled.stderr.strip().splitlines()[-1].startswith(
+        "error: no batch came from the input pipeline in 3 s (--stall-timeout); it is read in this process")
+
+
+@pytest.mark.slow
+def test_query_flags_for_another_kind_of_index_and_a_damaged_index_file_are_one_error_line(setup, tmp_path, capsys):
+    common = ["--images", str(setup / "walk1"), "--checkpoint", str(setup / "model")]
+    assert main(["build", "--index", str(tmp_path / "exact"), *common, "--image-size", SIZE]) == 0
+    assert main(["build", "--index", str(tmp_path / "ivf"), *common, "--image-size", SIZE, "--index-kind",
+                 "ivf_flat", "--nlist", "2"]) == 0
+    capsys.readouterr()
+    for index, flag, has, tunes in (("exact", "--nprobe", "no approximate index (exact search)", "ivf_flat/ivf_pq"),
+                                    ("ivf", "--ef-search", "a ivf_flat index", "hnsw")):
+        assert main(["query", "--index", str(tmp_path / index), *common, flag, "4"]) == 1
+        assert capsys.readouterr().err == (f"error: {flag}: {tmp_path / index} has {has}; the flag tunes {tunes} "
+                                           "indexes only\n")
+    approximate = tmp_path / "ivf" / "approximate-0.safetensors"
+    damaged = bytearray(approximate.read_bytes())
+    start = 8 + int.from_bytes(damaged[:8], "little")  # after safetensors' header: faiss's own header
+    damaged[start:start + 16] = b"\xff" * 16
+    approximate.write_bytes(bytes(damaged))
+    assert main(["query", "--index", str(tmp_path / "ivf"), *common]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {approximate}: a damaged approximate index file (") and err.count("\n") == 1

@@ -1,5 +1,6 @@
 """PCA projections against numpy's SVD of the whole sample, their streamed moments, and their files."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -84,6 +85,10 @@ def test_bad_projection_files_and_settings_are_refused(tmp_path):
         fit_projection(moments_of(flat), 4, whiten=True)
     with pytest.raises(ValueError, match="NaN or infinite"):
         moments_of(np.where(np.arange(8) == 3, np.nan, rows))
+    three = rows[:, :3] @ np.random.default_rng(1).normal(size=(3, 8)).astype(np.float32)  # spans 3 of 8 dimensions
+    assert fit_projection(moments_of(three), 3, whiten=True).dim == 3
+    with pytest.raises(ValueError, match="no variance along 2 of the 5 axes .* choose 3 dimensions or fewer"):
+        fit_projection(moments_of(three), 5, whiten=True)  # float32 noise: ~1e-9 of the first axis's variance
     path = tmp_path / "projection.safetensors"
     save_file({"mean": np.zeros(3, np.float32)}, str(path), metadata={"format": "something else"})
     with pytest.raises(ValueError, match=r"projection.safetensors: not a projection file \(format 'something else'"):
@@ -99,6 +104,15 @@ def test_bad_projection_files_and_settings_are_refused(tmp_path):
     path.write_bytes(b"not safetensors")
     with pytest.raises(ValueError, match="projection.safetensors: not a projection file"):
         load_projection(path)
+    whitened = fit_projection(moments_of(rows), 2, whiten=True)
+    for damage, why in ((dict(components=np.where(np.arange(8) == 5, np.nan, whitened.components)),
+                         "its components hold 2 NaN or infinite values"),
+                        (dict(variances=np.array([whitened.variances[0], 0.0])),
+                         "it whitens, and 1 of its 2 variances are zero or under 1e-06 of the largest"),
+                        (dict(mean=whitened.mean[:5]), r"mean \(5,\), components \(2, 8\)")):
+        save_projection(dataclasses.replace(whitened, **damage), path)
+        with pytest.raises(ValueError, match=f"projection.safetensors: not a usable projection: {why}"):
+            load_projection(path)
     with pytest.raises(ValueError, match=r"takes \(N, 8\) descriptors, got \(2, 5\)"):
         fit_projection(moments_of(rows), 2)(np.zeros((2, 5)))
     assert json.loads(metadata["settings"])["samples"] == 30

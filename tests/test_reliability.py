@@ -144,14 +144,17 @@ def test_resuming_with_other_model_or_data_settings_is_refused_naming_them(tmp_p
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", [["train.py", "--config", "configs/seq5.py", "--config.bogus=1"],
-                                     ["eval.py", "--config.model.width=1"],
-                                     ["eval.py", "--config.batch_size=many"]])
-def test_unknown_or_malformed_settings_get_one_error_line(command):
+@pytest.mark.parametrize("command, named", [(["train.py", "--config", "configs/seq5.py", "--config.bogus=1"], "bogus"),
+                                            (["train.py", "--config", "seq5:bf16,bf61"], "unknown config variant 'bf61'"),
+                                            (["eval.py", "--config", "eval:nordland,nordlnd", "--config.checkpoint=m"],
+                                             "config.datasets (the --config variant): unknown ['nordlnd']"),
+                                            (["eval.py", "--config.model.width=1"], "model"),
+                                            (["eval.py", "--config.batch_size=many"], "many")])
+def test_unknown_or_malformed_settings_get_one_error_line(command, named):
     result = subprocess.run([sys.executable, *command], cwd=REPO, capture_output=True, text=True)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-    message = result.stderr.strip().splitlines()[-1]
-    assert message.startswith("error: ") and ("bogus" in message or "model" in message or "many" in message)
+    (message,) = result.stderr.strip().splitlines()
+    assert message.startswith("error: ") and named in message
 
 
 def test_names_that_leave_the_dataset_folder_are_refused_by_the_readers(tmp_path):

@@ -158,13 +158,21 @@ def test_without_tensorflow_datasets_the_command_names_the_extra(tmp_path):
     assert "pip install 'unipr3d-jax[tfds]'" in finished.stderr
 
 
-def test_a_rebuild_reuses_an_identical_build_and_refuses_a_stale_one(tmp_path):
+def test_a_rebuild_reuses_an_identical_build_and_refuses_a_stale_one(tmp_path, capsys):
     write_gsv_cities(tmp_path / "gsv", cities=("London",), places=4, size_hw=(42, 56))
     assert build_main(["gsv_cities", "--manual-dir", str(tmp_path / "gsv"), "--data-dir", str(tmp_path / "b")]) == 0
     built = tmp_path / "b" / "gsv_cities" / "1.0.0"
     stamp = (built / "tables" / "paths.txt").stat().st_mtime_ns
     assert build_main(["gsv_cities", "--manual-dir", str(tmp_path / "gsv"), "--data-dir", str(tmp_path / "b")]) == 0
     assert (built / "tables" / "paths.txt").stat().st_mtime_ns == stamp  # nothing rewritten
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        f"gsv_cities: up to date (built earlier from the same image paths, image sizes and modification times, and "
+        f"byte-identical tables) {built}")
+    image = sorted((tmp_path / "gsv" / "Images" / "London").iterdir())[2]
+    image.write_bytes(image.read_bytes()[::-1])  # other contents under the same name and of the same size
+    with pytest.raises(DatasetError, match=r"built earlier from other contents \(image sizes or modification times "
+                                           r"\(tables/image_files.sha256: [0-9a-f]{64}\)\)"):
+        build("gsv_cities", tmp_path / "gsv", tmp_path / "b")
     table = tmp_path / "gsv" / "Dataframes" / "London.csv"
     lines = table.read_text().splitlines()
     table.write_text("\n".join(lines[:-4]) + "\n")  # one place fewer

@@ -104,8 +104,17 @@ def parse_config_flags(argv: list[str]) -> list[str]:
     except (AttributeError, KeyError) as error:  # ml_collections' way of saying "no such key"
         print(f"error: --config: no setting named {str(error).strip(chr(34))} in the config file", file=sys.stderr)
     except (flags.Error, TypeError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {_without_traceback(str(error))}", file=sys.stderr)
     sys.exit(2)
+
+
+def _without_traceback(message: str) -> str:
+    """ml_collections puts the traceback of an error in a config file's `get_config` (an unknown variant, say) into
+    its flag error: the error's first line and the exception's own, without the lines between."""
+    lines = message.strip().splitlines()
+    if not any(line.startswith("Traceback (most recent call last)") for line in lines):
+        return message
+    return f"{lines[0].rstrip(': ')}: {lines[-1].strip()}"
 
 
 def run_config_command(main, description: str, default_config: str | None = None) -> None:

@@ -28,7 +28,7 @@ from ml_collections import config_flags
 from unipr3d_jax.cli import exit_at_once, run_config_command
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.data import vg_format
-from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
+from unipr3d_jax.data.registry import DATASETS, SEQUENCE_DATASETS, load_dataset
 from unipr3d_jax.evaluation import (
     evaluate_places,
     format_table,
@@ -172,6 +172,10 @@ def check_config(config) -> None:
                         f"{config.save_predictions!r}")
     if config.save_only_wrong and not config.save_predictions:
         problems.append("config.save_only_wrong: set config.save_predictions to how many queries to draw")
+    unknown = [n for n in _dataset_names(config) if n not in DATASETS and n != OWN_FOLDERS]
+    if unknown or not _dataset_names(config):
+        problems.append(f"config.datasets (the --config variant): unknown {unknown or 'none given'}; choose from "
+                        f"{sorted(DATASETS) + [OWN_FOLDERS]}")
     if OWN_FOLDERS in _dataset_names(config):
         for key in ("database_folder", "queries_folder"):
             if not config[key]:

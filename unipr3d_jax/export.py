@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unipr3d_jax.cli import add_batch_size, add_image_size, first_line, positive_int
+from unipr3d_jax.staging import staging_path
 from unipr3d_jax.weights.hub import HUB_PREFIX
 
 FORMATS = ("onnx", "stablehlo")
@@ -128,10 +129,11 @@ def check_output(out, checkpoint, fmt: str, overwrite: bool = False) -> Path:
 @contextlib.contextmanager
 def _staged(out: Path):
     """Where to write the export (a path in a fresh folder beside `out`, under `out`'s name); once the block ends
-    without error, what was written there replaces its namesakes beside `out`. The folder is removed either way."""
-    staging = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
+    without error, what was written there replaces its namesakes beside `out`. The folder is removed either way, and
+    one a killed export left is removed by the next (`staging`)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = staging_path(out)
+    staging.mkdir()
     try:
         yield staging / out.name
         for entry in sorted(staging.iterdir()):

@@ -1,8 +1,8 @@
 """What a stored result was computed from, recorded as what it is rather than by name: input files by path, size
 and modification time, an ordered list of items by its digest, a model by its weights, a small file by its bytes.
 
-A file's identity is one `stat` (no read): about 2 s per million images on a local disk here, more on a network
-mount. An edit that keeps a file's size and its modification time to the nanosecond is not seen.
+A file's identity is one `stat` (no read): about 9 s per million images on a local disk here, more on a network
+mount (benchmarks/provenance.py). An edit that keeps a file's size and its modification time to the nanosecond is not seen.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def files_digest(items: Iterable[Sequence[str]], root: str | os.PathLike = "") -
 
 def weights_fingerprint(variables) -> str:
     """sha256 of every array of a variables tree: its key path, dtype, shape and bytes (as stored, before any
-    compute dtype). About 3 s for VGGT-1B's 1.2 G parameters on one core here."""
+    compute dtype). About 3 s for VGGT-1B's 1.26 G parameters on one core here."""
     digest = hashlib.sha256()
     for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
         array = np.ascontiguousarray(np.asarray(leaf))

@@ -17,16 +17,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from unipr3d_jax.data.image_records import PATHS_FILE, TABLES, import_tfds
+from unipr3d_jax.data.image_records import IMAGE_FILES_FILE, PATHS_FILE, TABLES, import_tfds
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.provenance import files_digest
 
 DATASETS = ("gsv_cities", "msls")  # the keys of tfds_builders.BUILDERS
+# What an earlier build is compared by: the images themselves are not read again.
+COMPARED = "the same image paths, image sizes and modification times, and byte-identical tables"
 
 
 def build(name: str, manual_dir, data_dir) -> tuple[Path, bool]:
     """Builds `name` from the dataset folder `manual_dir` under `data_dir`; returns the build's folder and whether it
-    was built now (False: an earlier build of the same images and tables is there). An earlier build of other
-    contents is refused, naming what differs."""
+    was built now (False: an earlier build of the same inputs, as `COMPARED` says, is there). An earlier build of
+    other inputs is refused, naming what differs."""
     if name not in DATASETS:
         raise ValueError(f"unknown dataset {name!r}; choose from {list(DATASETS)}")
     manual_dir = Path(manual_dir)
@@ -50,8 +53,7 @@ def build(name: str, manual_dir, data_dir) -> tuple[Path, bool]:
 
 
 def _differences(builder, manual_dir: Path, target: Path) -> list[str]:
-    """What differs between the folder now and what the build at `target` was made from: the image paths and the
-    dataset's tables, byte for byte (the images themselves are not read again)."""
+    """What differs between the folder now and what the build at `target` was made from (`COMPARED`)."""
     rows, tables = builder.rows(manual_dir)
     paths = sorted(r["path"] for r in rows)
     stored_paths = target / TABLES / PATHS_FILE
@@ -61,6 +63,11 @@ def _differences(builder, manual_dir: Path, target: Path) -> list[str]:
         differences.append(f"{len(before)} images then, {len(paths)} now")
     elif paths != before:
         differences.append("other image paths")
+    else:
+        stored_files = target / TABLES / IMAGE_FILES_FILE
+        recorded = stored_files.read_text().strip() if stored_files.is_file() else "not recorded"
+        if recorded != files_digest([[p] for p in paths], manual_dir):
+            differences.append(f"image sizes or modification times ({TABLES}/{IMAGE_FILES_FILE}: {recorded})")
     for table in tables:
         copy = target / TABLES / table.relative_to(manual_dir)
         if not copy.is_file() or copy.read_bytes() != table.read_bytes():
@@ -79,7 +86,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as error:  # DatasetError included: a missing image, table or column
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"{args.dataset}: {'built' if built else 'up to date (built earlier from the same images and tables)'} {out}")
+    print(f"{args.dataset}: {'built' if built else f'up to date (built earlier from {COMPARED})'} {out}")
     return 0
 
 

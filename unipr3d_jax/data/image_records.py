@@ -15,6 +15,7 @@ from unipr3d_jax.data.records import DatasetError
 
 TABLES = "tables"
 PATHS_FILE = "paths.txt"
+IMAGE_FILES_FILE = "image_files.sha256"  # the identity of the images a build read (`provenance.files_digest`)
 SPLIT = "train"
 # tensorflow_datasets resolves its lazy imports on first use, and two threads doing that at once deadlock (an import
 # lock against functools.cached_property's one lock for all instances): grain's prefetch threads all start reading at

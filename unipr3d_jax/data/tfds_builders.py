@@ -11,8 +11,9 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from unipr3d_jax.data import gsv_cities, msls
-from unipr3d_jax.data.image_records import PATHS_FILE, SPLIT, TABLES
+from unipr3d_jax.data.image_records import IMAGE_FILES_FILE, PATHS_FILE, SPLIT, TABLES
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.provenance import files_digest
 
 
 class _ImageRecords(tfds.core.GeneratorBasedBuilder, skip_registration=True):
@@ -42,6 +43,7 @@ class _ImageRecords(tfds.core.GeneratorBasedBuilder, skip_registration=True):
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(table, target)
         (build / TABLES / PATHS_FILE).write_text("".join(f"{r['path']}\n" for r in rows))
+        (build / TABLES / IMAGE_FILES_FILE).write_text(files_digest([[r["path"]] for r in rows], root) + "\n")
         return {SPLIT: self._generate_examples(root, rows)}
 
     def _generate_examples(self, root: Path, rows: list[dict]):

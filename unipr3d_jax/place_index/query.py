@@ -37,17 +37,25 @@ def _searchers(parts: list[IndexPart], args) -> list:
             for index in loaded]
 
 
-def _search_parts(descriptors: np.ndarray, parts: list[IndexPart], total: int, k: int, args):
+def _own_parts(parts: list[IndexPart], args) -> list[int]:
+    """The parts this process searches: its own with several processes (as many as built the index), else all."""
+    import jax
+
+    if jax.process_count() == 1:
+        return list(range(len(parts)))
+    if jax.process_count() != len(parts):
+        raise ValueError(f"{args.index}: built by {len(parts)} processes; query it with as many, or with one "
+                         f"(this query runs on {jax.process_count()})")
+    return [jax.process_index()]
+
+
+def _search_parts(descriptors: np.ndarray, parts: list[IndexPart], own: list[int], searchers: list, total: int,
+                  k: int):
     """(distances, entry numbers) of the k nearest entries: with several processes each searches its own part and
     the lists are merged over processes; one process searches every part and merges them itself."""
     import jax
 
     split = jax.process_count() > 1
-    if split and jax.process_count() != len(parts):
-        raise ValueError(f"{args.index}: built by {len(parts)} processes; query it with as many, or with one "
-                         f"(this query runs on {jax.process_count()})")
-    own = [jax.process_index()] if split else range(len(parts))
-    searchers = together(lambda: _searchers([parts[p] for p in own], args), split)
     found = [search_shards(descriptors, DatabaseShard(parts[p].descriptors, parts[p].items, total, split), k, searcher)
              for p, searcher in zip(own, searchers)]
     if len(found) == 1:
@@ -63,6 +71,8 @@ def query(args) -> int:
     lead = jax.process_index() == 0
     index = Path(args.index)
     meta, parts = read_parts(index)
+    own = _own_parts(parts, args)
+    searchers = together(lambda: _searchers([parts[p] for p in own], args), jax.process_count() > 1)
     identity = meta["identity"]
     model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"])
     if model_identity(model, variables) != identity["model"]:
@@ -74,7 +84,7 @@ def query(args) -> int:
     descriptors, _ = describe(model, variables, items, identity["size"], args.batch_size, projection=projection,
                               stall_timeout=args.stall_timeout)
     total = len(meta["entries"])
-    distances, neighbours = _search_parts(descriptors, parts, total, min(args.top_k, total), args)
+    distances, neighbours = _search_parts(descriptors, parts, own, searchers, total, min(args.top_k, total))
     if not lead:
         return 0
     positions = positions_of(frames, args.positions)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from unipr3d_jax.cli import first_line
 from unipr3d_jax.retrieval.store import read_chunks
 
 INDEX_KINDS = ("exact", "ivf_flat", "ivf_pq", "hnsw")
@@ -171,4 +172,13 @@ class ApproximateIndex:
         if metadata.get("format_version") != str(FORMAT_VERSION):
             raise ValueError(f"{path}: index format version {metadata.get('format_version')}, this version reads "
                              f"{FORMAT_VERSION}")
-        return cls(faiss.deserialize_index(serialised), IndexSettings(**json.loads(metadata["settings"])))
+        try:
+            settings = IndexSettings(**json.loads(metadata["settings"]))
+            index = faiss.deserialize_index(serialised)
+        except (RuntimeError, ValueError, TypeError, KeyError) as error:  # faiss raises RuntimeError on bad bytes
+            raise ValueError(f"{path}: a damaged approximate index file ({first_line(error)}); build the index "
+                             "again") from None
+        if index.ntotal != int(metadata.get("rows", index.ntotal)):
+            raise ValueError(f"{path}: holds {index.ntotal} rows where its header says {metadata['rows']}; build "
+                             "the index again")
+        return cls(index, settings)

@@ -23,6 +23,9 @@ from unipr3d_jax.retrieval.store import DescriptorStore, read_chunks
 
 FORMAT = "unipr3d-projection"
 FORMAT_VERSION = 1
+# Whitening divides by the square root of each axis's variance: an axis with less than this fraction of the first
+# axis's variance is noise of a sample that spans fewer dimensions (float32 scatter leaves ~1e-9 there), not data.
+MIN_WHITENED_VARIANCE = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,9 +113,11 @@ def fit_projection(moments: Moments, dim: int, whiten: bool = False, normalize: 
     variances, axes = np.linalg.eigh(moments.scatter / (moments.count - 1))
     order = np.argsort(variances)[::-1][:dim]
     variances, axes = variances[order], axes[:, order].T
-    if whiten and variances[-1] <= 1e-12 * variances[0]:
-        raise ValueError(f"the sample has no variance along {int((variances <= 1e-12 * variances[0]).sum())} of "
-                         f"the {dim} axes; whitening would divide by zero (choose a smaller dimension)")
+    flat = int((variances <= MIN_WHITENED_VARIANCE * variances[0]).sum())
+    if whiten and flat:
+        raise ValueError(f"the sample has (almost) no variance along {flat} of the {dim} axes (under "
+                         f"{MIN_WHITENED_VARIANCE:g} of the first axis's): whitening would amplify noise; choose "
+                         f"{dim - flat} dimensions or fewer")
     # One sign per axis, independent of the eigensolver: its largest coefficient is positive.
     axes *= np.sign(axes[np.arange(dim), np.abs(axes).argmax(axis=1)])[:, None]
     return Projection(moments.mean.astype(np.float32), axes.astype(np.float32), variances, whiten, normalize,
@@ -154,8 +159,28 @@ def load_projection(path: str | os.PathLike) -> Projection:
     if missing:
         raise ValueError(f"{path}: projection lacks {sorted(missing)}")
     settings = json.loads(metadata["settings"])
-    return Projection(tensors["mean"], tensors["components"], tensors["variances"], bool(settings["whiten"]),
-                      bool(settings["normalize"]), int(settings["samples"]))
+    projection = Projection(tensors["mean"], tensors["components"], tensors["variances"], bool(settings["whiten"]),
+                            bool(settings["normalize"]), int(settings["samples"]))
+    problem = _unusable(projection)
+    if problem:
+        raise ValueError(f"{path}: not a usable projection: {problem}")
+    return projection
+
+
+def _unusable(projection: Projection) -> str:
+    """Why a loaded projection would give wrong descriptors (non-finite ones, say), or ""."""
+    mean, components, variances = projection.mean, projection.components, np.asarray(projection.variances)
+    if mean.ndim != 1 or components.ndim != 2 or components.shape[1] != len(mean) or variances.shape != (
+            len(components),):
+        return (f"mean {mean.shape}, components {components.shape} and variances {variances.shape} do not fit "
+                "together")
+    for name, array in (("mean", mean), ("components", components), ("variances", variances)):
+        if not np.isfinite(array).all():
+            return f"its {name} hold {int((~np.isfinite(array)).sum())} NaN or infinite values"
+    if projection.whiten and not (variances > MIN_WHITENED_VARIANCE * variances.max(initial=0.0)).all():
+        return (f"it whitens, and {int((variances <= MIN_WHITENED_VARIANCE * variances.max(initial=0.0)).sum())} of "
+                f"its {len(variances)} variances are zero or under {MIN_WHITENED_VARIANCE:g} of the largest")
+    return ""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,14 +1,18 @@
 """Checkpoints named `hf://owner/name[/file]` come from the Hugging Face Hub through `huggingface_hub` (the `hub`
 extra): downloaded once into its cache, read from the cache offline (`HF_HUB_OFFLINE=1`). `file` defaults to
 model.safetensors, the file `facebook/VGGT-1B` holds (the released UniPR-3D checkpoints are files of
-`dtc111/UniPR-3D`: name them). A cached file is checked once against the digest its blob is named by (sha256 for
-files in Git LFS, Git's blob sha1 for the others), and again whenever the blob changes on disk."""
+`dtc111/UniPR-3D`: name them). A cached file is checked against the digest its blob is named by (sha256 for
+files in Git LFS, Git's blob sha1 for the others) every time it is used: bytes that changed on disk with their size
+and modification time kept (bit rot) are found too. That reads the file once more: about 4.2 s for VGGT-1B's 5 GB
+here (docs/reliability.md)."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 from pathlib import Path
+
+from unipr3d_jax.provenance import content_digest
 
 HUB_PREFIX = "hf://"
 DEFAULT_FILE = "model.safetensors"
@@ -39,34 +43,16 @@ def checkpoint_path(src: str | os.PathLike) -> Path:
     return path
 
 
-def _verified_marker(blob: Path) -> Path:
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return cache / "unipr3d_jax" / "verified_hub_blobs" / blob.name
-
-
 def check_blob(path: Path, what: str) -> None:
-    """Refuses a cached file whose content does not hash to its blob's name; remembers a file that does (by its size
-    and modification time), so a multi-GB checkpoint is hashed once."""
+    """Refuses a cached file whose content does not hash to its blob's name."""
     blob = path.resolve()
-    stat = blob.stat()
-    stamp = f"{stat.st_size} {stat.st_mtime_ns}"
-    marker = _verified_marker(blob)
-    if marker.is_file() and marker.read_text() == stamp:
-        return
     if len(blob.name) == 64:
         digest, kind = hashlib.sha256(), "sha256"
     elif len(blob.name) == 40:
-        digest, kind = hashlib.sha1(f"blob {stat.st_size}\0".encode()), "Git blob sha1"
+        digest, kind = hashlib.sha1(f"blob {blob.stat().st_size}\0".encode()), "Git blob sha1"
     else:
         raise ValueError(f"{blob}: the cached blob of {what} is not named by a digest, so it cannot be checked")
-    with open(blob, "rb") as f:
-        while chunk := f.read(1 << 24):
-            digest.update(chunk)
-    if digest.hexdigest() != blob.name:
-        raise ValueError(f"{blob}: the cached copy of {what} is damaged (its {kind} is {digest.hexdigest()}, not the "
-                         "one its blob is named by); delete it to download it again")
-    try:
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(stamp)
-    except OSError:  # a read-only home: checked again next time
-        pass
+    found = content_digest(blob, digest)
+    if found != blob.name:
+        raise ValueError(f"{blob}: the cached copy of {what} is damaged (its {kind} is {found}, not the one its "
+                         "blob is named by); delete it to download it again")

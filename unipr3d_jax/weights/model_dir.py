@@ -23,6 +23,7 @@ from flax import traverse_util
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
+from unipr3d_jax.staging import staging_path
 from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
 FORMAT_VERSION = 1
@@ -77,8 +78,7 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
     exist, or be empty)."""
     dst = check_output_free(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    staging = dst.parent / f".{dst.name}.partial-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
+    staging = staging_path(dst)
     staging.mkdir()
     try:
         quiet_orbax_failures()

@@ -1,0 +1,29 @@
+"""Outputs written beside their final name, then renamed into place: the staging path, and the removal of what a
+killed writer left there (a model directory, an export)."""
+
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+from pathlib import Path
+
+
+def staging_path(out: Path) -> Path:
+    """`.<name>.partial-<pid>` beside `out`, empty. Staging folders of `out` whose process is no longer running on
+    this machine (killed part way) are removed first, so a later write keeps nothing of them."""
+    for left in out.parent.glob(f".{glob.escape(out.name)}.partial-*"):
+        pid = left.name.rpartition(".partial-")[2].split("-")[0]
+        if pid.isdigit() and (int(pid) == os.getpid() or not _running(int(pid))):
+            shutil.rmtree(left, ignore_errors=True) if left.is_dir() else left.unlink(missing_ok=True)
+    return out.parent / f".{out.name}.partial-{os.getpid()}"
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
