@@ -34,6 +34,12 @@ def _timed(work, repeats: int = 2) -> float:
     return best
 
 
+def _weights_seconds(params: int, chunk: int = 25_000_000) -> float:
+    """The fingerprint of a variables tree of `params` float32 values in arrays of `chunk` (freed on return)."""
+    leaves = {f"w{i}": np.full(min(chunk, params - i * chunk), 0.5, np.float32) for i in range(-(-params // chunk))}
+    return _timed(lambda: weights_fingerprint({"params": leaves}))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--files", type=int, default=100_000, help="image files stat-ed (times scaled to a million)")
@@ -53,13 +59,8 @@ def main() -> None:
         rows.append({"what": "image files' size and mtime (files_digest)", "size": f"{args.files:,} files",
                      "seconds": seconds, "per_million_images_s": seconds * 1e6 / args.files})
 
-        chunk = 25_000_000
-        leaves = {f"w{i}": np.full(min(chunk, int(args.params) - i * chunk), 0.5, np.float32)
-                  for i in range(-(-int(args.params) // chunk))}
-        seconds = _timed(lambda: weights_fingerprint({"params": leaves}))
         rows.append({"what": "model weights (weights_fingerprint)", "size": f"{args.params / 1e9:.2f} G float32",
-                     "seconds": seconds})
-        del leaves
+                     "seconds": _weights_seconds(int(args.params))})
 
         blob = scratch / "blob"
         block = np.random.default_rng(0).bytes(1 << 26)

@@ -11,7 +11,8 @@ import numpy as np
 from unipr3d_jax.folder_lock import FolderLock
 from unipr3d_jax.place_index.descriptors import describe, model_identity
 from unipr3d_jax.place_index.frames import list_frames, make_items
-from unipr3d_jax.place_index.pending import committed_earlier, pending_build, remove_other_counts, resumable
+from unipr3d_jax.place_index.pending import (PendingBuild, committed_earlier, pending_build, remove_other_counts,
+                                             resumable)
 from unipr3d_jax.place_index.positions import item_position, positions_of
 from unipr3d_jax.place_index.storage import INDEX_FILE, IndexPart, read_parts, remove_stale, write_meta, write_part
 from unipr3d_jax.retrieval.approximate import ApproximateIndex, IndexSettings
@@ -98,8 +99,9 @@ def _build(args) -> int:
     frames = together(lambda: list_frames(Path(args.images), index / "frames", args.video_stride, write=lead), split)
     positions = positions_of(frames, args.positions)
     items = make_items(frames, args.sequence_length)
+    generation = 0 if old is None else old.get("generation", 0) + 1
     pending = pending_build(index, {"identity": identity, "projection_from": str(args.projection or ""),
-                                    "appends_to": None if old is None else old["generation"]}, items, process,
+                                    "appends_to": None if old is None else generation - 1}, items, process,
                             processes)
     committed = committed_earlier(pending, old, len(items), split)
     if committed is not None:  # the last build was stopped after its commit: finish its clean-up
@@ -123,16 +125,27 @@ def _build(args) -> int:
         rows = np.concatenate([own.descriptors, rows])
         numbers = np.concatenate([own.items, numbers + len(old["entries"])])
         entries = old["entries"] + entries
-    generation = 0 if old is None else old.get("generation", 0) + 1
-    together(lambda: write_part(index, generation, rows, numbers, approximate, process, processes), split)
-    together(lambda: write_meta(index, identity, entries, generation, processes, approximate, projection,
-                                pending.name) if lead else None, split)
-    pending.remove()
+    _commit(index, pending, generation, identity, entries, rows, numbers, approximate, projection)
     if lead:
-        remove_stale(index)
         resumed = f", {stats['resumed']} of them described by an interrupted build" if stats["resumed"] else ""
         searched = "" if approximate.kind == "exact" else f", {approximate.kind} index"
         over = f" in {processes} parts" if split else ""
         print(f"{index}: {len(entries)} items ({len(items)} added{resumed}), descriptors "
               f"({len(entries)}, {rows.shape[1]}){over}{searched}")
     return 0
+
+
+def _commit(index: Path, pending: PendingBuild, generation: int, identity: dict, entries: list, rows: np.ndarray,
+            numbers: np.ndarray, approximate: IndexSettings, projection: Projection | None) -> None:
+    """Every process's part of the new generation, then index.json naming it and the build (the commit: process
+    0's atomic rename), then the pending files and the older generation's files removed."""
+    import jax
+
+    process, processes = jax.process_index(), jax.process_count()
+    split = processes > 1
+    together(lambda: write_part(index, generation, rows, numbers, approximate, process, processes), split)
+    together(lambda: write_meta(index, identity, entries, generation, processes, approximate, projection,
+                                pending.name) if process == 0 else None, split)
+    pending.remove()
+    if process == 0:
+        remove_stale(index)
