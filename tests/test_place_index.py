@@ -356,7 +356,7 @@ def test_query_flags_for_another_kind_of_index_and_a_damaged_index_file_are_one_
                  "ivf_flat", "--nlist", "2"]) == 0
     capsys.readouterr()
     for index, flag, has, tunes in (("exact", "--nprobe", "no approximate index (exact search)", "ivf_flat/ivf_pq"),
-                                    ("ivf", "--ef-search", "a ivf_flat index", "hnsw")):
+                                    ("ivf", "--ef-search", "an approximate index of kind ivf_flat", "hnsw")):
         assert main(["query", "--index", str(tmp_path / index), *common, flag, "4"]) == 1
         assert capsys.readouterr().err == (f"error: {flag}: {tmp_path / index} has {has}; the flag tunes {tunes} "
                                            "indexes only\n")

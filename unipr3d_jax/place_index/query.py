@@ -26,7 +26,7 @@ def _searchers(parts: list[IndexPart], args) -> list:
     flag for another kind of index is refused naming the index's kind)."""
     loaded = [None if p.approximate is None else ApproximateIndex.load(p.approximate) for p in parts]
     kind = "exact" if loaded[0] is None else loaded[0].settings.kind
-    has = "no approximate index (exact search)" if kind == "exact" else f"a {kind} index"
+    has = "no approximate index (exact search)" if kind == "exact" else f"an approximate index of kind {kind}"
     for flag, kinds in SEARCH_FLAGS.items():
         if getattr(args, flag) is not None and kind not in kinds:
             raise ValueError(f"--{flag.replace('_', '-')}: {args.index} has {has}; the flag tunes "
