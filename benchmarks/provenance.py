@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import report
 
 from unipr3d_jax.provenance import content_digest, files_digest, weights_fingerprint
-from unipr3d_jax.retrieval.store import DescriptorStore, prefix_digests
+from unipr3d_jax.retrieval.store import DescriptorStore, prefix_digest
 
 DESCRIPTOR_DIM = 17152
 
@@ -77,7 +77,7 @@ def main() -> None:
         for start in range(0, args.store_rows, 1024):
             store.append(np.full((min(1024, args.store_rows - start), DESCRIPTOR_DIM), 0.25, np.float32))
         store.close()
-        seconds = _timed(lambda: prefix_digests(scratch / "database.npy", [args.store_rows]))
+        seconds = _timed(lambda: prefix_digest(scratch / "database.npy", args.store_rows))
         rows.append({"what": "descriptor store's rows (resume proof)",
                      "size": f"{args.store_rows:,} x {DESCRIPTOR_DIM:,} float32", "seconds": seconds})
     report("provenance", rows, ["what", "size", "seconds", "per_million_images_s"])

@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unipr3d_jax.retrieval.store import prefix_digests
+from unipr3d_jax.retrieval.store import prefix_digest
 
 PROGRESS_SUFFIX = ".progress.json"
 REMEDY = "choose another workdir, or pass --config.resume=False to describe again"
@@ -39,10 +39,16 @@ class PassProgress:
         self.path = self.store.with_name(self.store.name + PROGRESS_SUFFIX)
         self.settings, self.resume, self.derived = settings, resume, dict(derived or {})
         self._proven = (0, 0, hashlib.sha256())  # (items, rows, sha256 of those rows) proved by items_done
+        self._proved_for: int | None = None  # the item count items_done proved the store for
+        self._parts: dict[Path, PassProgress] = {}
 
     def at(self, store_path: str | os.PathLike) -> "PassProgress":
-        """The same pass's record for another store (a process's own part of a split store)."""
-        return PassProgress(store_path, self.settings, self.resume, self.derived)
+        """The same pass's record for another store (a process's own part of a split store): one object per
+        store, so what it proved is proved once."""
+        path = Path(store_path)
+        if path == self.store:
+            return self
+        return self._parts.setdefault(path, PassProgress(path, self.settings, self.resume, self.derived))
 
     def recorded_settings(self) -> dict | None:
         """The settings the record was written with (None without one); ResumeRefused for a damaged record."""
@@ -54,6 +60,8 @@ class PassProgress:
         does not hold the rows the record counts."""
         if not self.resume or not self.path.is_file() or not self.store.is_file():
             return 0
+        if self._proved_for == count:
+            return self._proven[0]
         record = self._read()
         settings = dict(self.settings, items=count)
         changed = sorted(k for k in set(record["settings"]) | set(settings)
@@ -65,7 +73,7 @@ class PassProgress:
         if digest.hexdigest() != record["rows_sha256"]:
             raise ResumeRefused(f"{self.store}: its first {record['rows']} rows are not those {self.path} "
                                 f"recorded (the store was changed, or the record is ahead of it); {REMEDY}")
-        self._proven = (record["done"], record["rows"], digest)
+        self._proven, self._proved_for = (record["done"], record["rows"], digest), count
         return record["done"]
 
     def digest_at(self, done: int, rows: int):
@@ -89,7 +97,7 @@ class PassProgress:
 
     def _prefix_digest(self, rows: int):
         try:
-            return prefix_digests(self.store, [rows])[rows]
+            return prefix_digest(self.store, rows)
         except ValueError as error:
             raise ResumeRefused(f"{error}; {self.path} cannot be resumed from: {REMEDY}") from None
 

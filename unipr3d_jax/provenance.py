@@ -2,7 +2,8 @@
 and modification time, an ordered list of items by its digest, a model by its weights, a small file by its bytes.
 
 A file's identity is one `stat` (no read): about 9 s per million images on a local disk here, more on a network
-mount (benchmarks/provenance.py). An edit that keeps a file's size and its modification time to the nanosecond is not seen.
+mount (benchmarks/provenance.py). An edit that keeps a file's size and its modification time to the nanosecond
+is not seen.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import os
 from pathlib import Path
 from typing import Iterable, Sequence
 
-import jax
 import numpy as np
 
 READ_CHUNK = 1 << 24
@@ -41,6 +41,8 @@ def files_digest(items: Iterable[Sequence[str]], root: str | os.PathLike = "") -
 def weights_fingerprint(variables) -> str:
     """sha256 of every array of a variables tree: its key path, dtype, shape and bytes (as stored, before any
     compute dtype). About 3 s for VGGT-1B's 1.26 G parameters on one core here."""
+    import jax
+
     digest = hashlib.sha256()
     for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
         array = np.ascontiguousarray(np.asarray(leaf))

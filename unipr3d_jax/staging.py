@@ -14,8 +14,12 @@ def staging_path(out: Path) -> Path:
     this machine (killed part way) are removed first, so a later write keeps nothing of them."""
     for left in out.parent.glob(f".{glob.escape(out.name)}.partial-*"):
         pid = left.name.rpartition(".partial-")[2].split("-")[0]
-        if pid.isdigit() and (int(pid) == os.getpid() or not _running(int(pid))):
-            shutil.rmtree(left, ignore_errors=True) if left.is_dir() else left.unlink(missing_ok=True)
+        if not pid.isdigit() or (int(pid) != os.getpid() and _running(int(pid))):
+            continue
+        if left.is_dir():
+            shutil.rmtree(left, ignore_errors=True)
+        else:
+            left.unlink(missing_ok=True)
     return out.parent / f".{out.name}.partial-{os.getpid()}"
 
 

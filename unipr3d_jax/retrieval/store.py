@@ -75,23 +75,21 @@ def store_layout(path: Path) -> tuple[tuple, np.dtype, int]:
     return shape, dtype, offset
 
 
-def prefix_digests(path: Path, rows: list[int]) -> dict:
-    """sha256 objects of the store's first `r` rows for each `r` in `rows` (as `DescriptorStore` digests them),
-    read once in order; ValueError naming the file where it holds fewer rows or is not exactly its declared size."""
+def prefix_digest(path: Path, rows: int):
+    """The sha256 object of the store's first `rows` rows (as `DescriptorStore` digests them), read in 16 MiB
+    pieces; ValueError naming the file where it holds fewer rows or is not exactly its declared size."""
     shape, dtype, offset = store_layout(path)
-    row_bytes = shape[1] * dtype.itemsize
-    if max(rows, default=0) > shape[0]:
-        raise ValueError(f"{path}: holds {shape[0]} rows, fewer than the {max(rows)} its record counts")
-    digest, found, at = hashlib.sha256(), {}, 0
+    if rows > shape[0]:
+        raise ValueError(f"{path}: holds {shape[0]} rows, fewer than the {rows} its record counts")
+    digest, left = hashlib.sha256(), rows * shape[1] * dtype.itemsize
     with open(path, "rb") as f:
         f.seek(offset)
-        for target in sorted(set(rows)):
-            while at < target:
-                count = min(target - at, max(1, (1 << 24) // row_bytes))
-                digest.update(f.read(count * row_bytes))
-                at += count
-            found[target] = digest.copy()
-    return found
+        while left:
+            left -= len(piece := f.read(min(left, 1 << 24)))
+            if not piece:
+                raise ValueError(f"{path}: ends before its {rows} rows")
+            digest.update(piece)
+    return digest
 
 
 def read_chunks(database, chunk_size: int):
