@@ -17,6 +17,8 @@ def get_config(datasets: str = "msls_val"):
     config.datasets = datasets
     config.checkpoint = ""  # converted directory, or a reference .ckpt / .pt / .safetensors
     config.compute_dtype = ""  # "" : bfloat16 on GPUs and TPUs, float32 on CPU; or "float32" / "bfloat16"
+    # "": the platform's (unipr3d_jax.attention.default_implementation); or "xla", "cudnn", "blockwise", "splash"
+    config.attention_implementation = ""
     config.stored_lora = "apply"  # what the reference evaluation computes (docs/checkpoints.md: the stored-LoRA trap)
     config.data_root = ""  # parent of the dataset folders (msls/, pittsburgh/, nordland/, ...)
     # datasets=folders: your own "@"-format folders (UTM in the file names), positives within positive_radius metres

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec
+
+from unipr3d_jax.sharding import DATA
 
 
 def dot_product_attention(q, k, v, mask=None, implementation: str | None = None):
@@ -14,18 +18,90 @@ def dot_product_attention(q, k, v, mask=None, implementation: str | None = None)
     q, k, v are (batch, tokens, heads, head_dim): the layout `jax.nn.dot_product_attention` expects. A
     (batch, heads, tokens, head_dim) array passed here would attend across heads without any error, so the
     rank and the head axis are checked. `mask` is boolean, broadcastable to (batch, heads, q_tokens, k_tokens),
-    True where attention is allowed. `implementation` is "xla", "cudnn", "blockwise" (`blockwise_attention`),
-    "splash" (`splash_attention`, TPU) or None: blockwise on CPU, where it is about 3x faster than XLA's attention
-    at VGGT-1B's sizes and never holds a (tokens, tokens) score matrix, and JAX's choice elsewhere.
+    True where attention is allowed. `implementation` is "xla", "cudnn" (`cudnn_attention`), "blockwise"
+    (`blockwise_attention`), "splash" (`splash_attention`, TPU) or None: `default_implementation` of the platform
+    the program is built for.
     """
     if q.ndim != 4 or k.shape != v.shape or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
         raise ValueError(f"attention expects q, k, v as (batch, tokens, heads, head_dim) with matching batch, heads "
                          f"and head_dim; got q {q.shape}, k {k.shape}, v {v.shape}")
-    if implementation == "blockwise" or (implementation is None and jax.default_backend() == "cpu"):
+    platform = program_platform()
+    implementation = implementation or default_implementation(platform)
+    if implementation in FUSED_KERNEL_PLATFORM and FUSED_KERNEL_PLATFORM[implementation] != platform:
+        raise ValueError(f"attention_implementation={implementation!r} is a {FUSED_KERNEL_PLATFORM[implementation]} "
+                         f"kernel; this program is built for {platform}: choose 'xla', 'blockwise' or leave it unset")
+    if implementation == "blockwise":
         return blockwise_attention(q, k, v, mask)
     if implementation == "splash":
-        return splash_attention(q, k, v, mask)
+        return per_data_shard(splash_attention, q, k, v, mask)
+    if implementation == "cudnn":
+        return per_data_shard(cudnn_attention, q, k, v, mask)
     return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
+
+
+FUSED_KERNEL_PLATFORM = {"splash": "tpu", "cudnn": "gpu"}
+
+
+def default_implementation(platform: str) -> str:
+    """Blockwise on CPU, where it is about 3x faster than XLA's attention at VGGT-1B's sizes and never holds a
+    (tokens, tokens) score matrix; XLA's attention elsewhere (what `jax.nn.dot_product_attention` picks itself)."""
+    return "blockwise" if platform == "cpu" else "xla"
+
+
+def program_platform() -> str:
+    """The platform of the mesh a program is traced for (`sharding.traced_on`), else JAX's default backend: a
+    program built for compile-only TPU or GPU devices makes the choices of that platform."""
+    device = jax.sharding.get_abstract_mesh().abstract_device
+    return jax.default_backend() if device is None else device.platform
+
+
+def per_data_shard(kernel, q, k, v, mask):
+    """`kernel(q, k, v, mask)` on each device's rows of the batch: the fused kernels are custom calls that XLA cannot
+    partition itself, so inside a program traced on a mesh they run under `jax.shard_map` over its data axis."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or DATA not in mesh.axis_names or mesh.shape[DATA] == 1:
+        return kernel(q, k, v, mask)
+    if q.shape[0] % mesh.shape[DATA]:
+        raise ValueError(f"attention over a batch of {q.shape[0]} cannot be split over the {mesh.shape[DATA]} "
+                         "devices of the data axis")
+    rows = PartitionSpec(DATA)
+    if mask is None:
+        return jax.shard_map(lambda q, k, v: kernel(q, k, v, None), in_specs=(rows,) * 3, out_specs=rows,
+                             check_vma=False)(q, k, v)
+    mask = _four_dimensional(mask)
+    mask_rows = rows if mask.shape[0] > 1 else PartitionSpec()
+    return jax.shard_map(kernel, in_specs=(rows,) * 3 + (mask_rows,), out_specs=rows, check_vma=False)(q, k, v, mask)
+
+
+CUDNN_DTYPES = (jnp.bfloat16, jnp.float16)
+
+
+def cudnn_attention(q, k, v, mask=None):
+    """cuDNN's fused flash attention (NVIDIA GPUs) through `jax.nn.dot_product_attention`, with the layout and masks
+    of `dot_product_attention`. cuDNN refuses odd token counts in training and float32 inputs: tokens are padded to
+    an even count (padding keys masked, padding queries dropped), and float32 is an error naming the settings that
+    choose another dtype or implementation (no silent change of either)."""
+    if q.dtype not in CUDNN_DTYPES:
+        raise ValueError(f"attention_implementation='cudnn' takes bfloat16 or float16 inputs, got {q.dtype}: set "
+                         "compute_dtype='bfloat16' (the recipes' :bf16 variant, eval's config.compute_dtype) or "
+                         "attention_implementation='xla'")
+    tokens, keys = q.shape[1], k.shape[1]
+    padded_q, padded_k = tokens + tokens % 2, keys + keys % 2
+    pad = lambda x, to: jnp.pad(x, ((0, 0), (0, to - x.shape[1]), (0, 0), (0, 0)))
+    lengths = {}
+    if mask is not None:  # padding keys are masked; padding queries see every key (their rows are dropped)
+        mask = _four_dimensional(mask)
+        mask = jnp.pad(jnp.broadcast_to(mask, mask.shape[:2] + (tokens, keys)), ((0, 0), (0, 0), (0, 0),
+                                                                                 (0, padded_k - keys)))
+        mask = jnp.pad(mask, ((0, 0), (0, 0), (0, padded_q - tokens), (0, 0)), constant_values=True)
+    elif padded_k != keys:
+        lengths = dict(query_seq_lengths=jnp.full((q.shape[0],), tokens, jnp.int32),
+                       key_value_seq_lengths=jnp.full((q.shape[0],), keys, jnp.int32))
+    out = _cudnn_kernel(pad(q, padded_q), pad(k, padded_k), pad(v, padded_k), mask=mask, **lengths)
+    return out[:, :tokens]
+
+
+_cudnn_kernel = functools.partial(jax.nn.dot_product_attention, implementation="cudnn")
 
 
 # Chosen by measurement (benchmarks/README.md, "VGGT-1B against the reference aggregator"): per head, blocks of up
@@ -124,6 +200,12 @@ def splash_attention(q, k, v, mask=None, interpret: bool = False):
     from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as masks
 
     batch, tokens, heads, dim = q.shape
+    if q.dtype == jnp.bfloat16 and str(jax.config.jax_default_matmul_precision) in ("highest", "float32"):
+        # The kernels' matmuls (the backward's too, traced later) take the precision in force: Mosaic refuses
+        # float32 passes over bfloat16 inputs ("Bad lhs type").
+        raise ValueError("splash attention over bfloat16 cannot run under jax_default_matmul_precision="
+                         f"{jax.config.jax_default_matmul_precision!r}: unset it, or choose "
+                         "attention_implementation='xla'")
     if k.shape[1] != tokens:
         raise ValueError(f"splash attention here is self-attention: {tokens} queries but {k.shape[1]} keys")
     padded = -(-tokens // SPLASH_TILE) * SPLASH_TILE

@@ -185,6 +185,7 @@ def encode_frames(config: BackboneConfig, variables: dict, images):
 
 def init_backbone(config: BackboneConfig, rng, image_hw: tuple[int, int] = (28, 28), frames: int = 2):
     """Random parameters for a backbone of this config (frames >= 2 so both token slots are used)."""
-    model = VGGTBackbone(config)
     images = jnp.zeros((1, frames) + tuple(image_hw) + (3,), jnp.float32)
-    return model, jax.jit(model.init)(rng, images)
+    # The variables do not depend on how attention is computed: XLA's, which builds for any platform and batch.
+    shaping = VGGTBackbone(config.replace(attention_implementation="xla"))
+    return VGGTBackbone(config), jax.jit(shaping.init)(rng, images)

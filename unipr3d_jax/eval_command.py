@@ -26,6 +26,7 @@ from absl import app
 from ml_collections import config_flags
 
 from unipr3d_jax.cli import exit_at_once, run_config_command
+from unipr3d_jax.config import ATTENTION_IMPLEMENTATIONS
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.data import vg_format
 from unipr3d_jax.data.registry import DATASETS, SEQUENCE_DATASETS, load_dataset
@@ -78,7 +79,8 @@ def _describer(config):
     from unipr3d_jax import load_unipr3d
 
     model, variables = load_unipr3d(config.checkpoint, stored_lora=config.stored_lora,
-                                    compute_dtype=config.compute_dtype or None)
+                                    compute_dtype=config.compute_dtype or None,
+                                    attention_implementation=config.attention_implementation or None)
     # A fitted projection file is applied as the descriptors come out: the stores hold compact descriptors.
     projection = load_projection(config.projection.file) if config.projection.file else None
     describer = Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
@@ -90,7 +92,8 @@ def _resume_settings(config, variables) -> dict:
     """What the stored descriptors of every pass depend on besides its items: a rerun with the same workdir
     continues them only if these match. The model and the projection are recorded by content, not by path."""
     return {"model_weights_sha256": weights_fingerprint(variables), "stored_lora": config.stored_lora,
-            "compute_dtype": config.compute_dtype, "image_size": list(config.image_size),
+            "compute_dtype": config.compute_dtype, "attention_implementation": config.attention_implementation,
+            "image_size": list(config.image_size),
             "batch_size": config.batch_size,
             "projection_file_sha256": content_digest(config.projection.file) if config.projection.file else None}
 
@@ -182,6 +185,9 @@ def check_config(config) -> None:
                 problems.append(f"config.{key}: datasets={OWN_FOLDERS} needs the folder of your \"@\"-format images")
         if not config.positive_radius > 0:
             problems.append(f"config.positive_radius: must be positive metres, got {config.positive_radius!r}")
+    if config.attention_implementation not in ("", *filter(None, ATTENTION_IMPLEMENTATIONS)):
+        problems.append(f"config.attention_implementation: must be '' (the platform's) or one of "
+                        f"{list(filter(None, ATTENTION_IMPLEMENTATIONS))}, got {config.attention_implementation!r}")
     if config.store_dtype not in [d.name for d in STORE_DTYPES]:
         problems.append(f"config.store_dtype: must be one of {[d.name for d in STORE_DTYPES]}, got "
                         f"{config.store_dtype!r}")

@@ -35,7 +35,7 @@ from unipr3d_jax.retrieval import DescriptorStore
 from unipr3d_jax.retrieval.projection import Projection
 from unipr3d_jax.retrieval.sharded import DatabaseShard, owned_items, shard_store_path
 from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, process_rows, put_on_mesh,
-                                  replicated)
+                                  replicated, traced_on)
 
 # keys -> float32 (len(keys), H, W, 3) in [0, 1], e.g. unipr3d_jax.data.pipelines.LoadFrames(root, size_hw)
 FrameLoader = Callable[[Sequence[str]], np.ndarray]
@@ -154,10 +154,11 @@ def compiled_programs(model, mesh) -> dict:
         tokens = jax.eval_shape(lambda: encode_frames(model.config.backbone, variables, frames[:1]))
         return jax.tree.map(lambda t: jnp.zeros((capacity + 1,) + t.shape[1:], t.dtype), tokens)
 
-    return {"forward": jax.jit(model.apply, out_shardings=by_batch),
-            "empty_cache": jax.jit(empty_cache, static_argnums=2, out_shardings=everywhere),
-            "encode_into": jax.jit(encode_into, out_shardings=everywhere, donate_argnums=1),
-            "from_cache": jax.jit(from_cache, static_argnums=3, out_shardings=by_batch)}
+    on_mesh = functools.partial(traced_on, mesh)
+    return {"forward": jax.jit(on_mesh(model.apply), out_shardings=by_batch),
+            "empty_cache": jax.jit(on_mesh(empty_cache), static_argnums=2, out_shardings=everywhere),
+            "encode_into": jax.jit(on_mesh(encode_into), out_shardings=everywhere, donate_argnums=1),
+            "from_cache": jax.jit(on_mesh(from_cache), static_argnums=3, out_shardings=by_batch)}
 
 
 class Describer:

@@ -77,10 +77,11 @@ class UniPR3D(nn.Module):
 
 def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
     """Random variables ({"params"}, plus {"lora"} when config.backbone.lora_rank > 0) for this config."""
-    model = UniPR3D(config)
     grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
     side = grid * config.backbone.patch_size
-    return model, jax.jit(model.init)(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
+    # The variables do not depend on how attention is computed: XLA's, which builds for any platform and batch.
+    shaping = UniPR3D(config.replace(attention_implementation="xla"))
+    return UniPR3D(config), jax.jit(shaping.init)(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
 
 
 def variable_shapes(config: BackboneConfig | UniPR3DConfig) -> dict[tuple[str, ...], tuple[int, ...]]:

@@ -8,6 +8,7 @@ global batch that its own devices hold.
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import jax
@@ -51,6 +52,12 @@ def tree_sharding(mesh, tree):
     return jax.tree.map(lambda x: leaf_sharding(mesh, np.shape(x)), tree)
 
 
+def abstract_on_mesh(mesh, tree):
+    """ShapeDtypeStructs of the pytree's leaves carrying the shardings `tree_sharding` gives them."""
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree,
+                        tree_sharding(mesh, tree))
+
+
 def put_on_mesh(mesh, tree):
     """The pytree on the mesh, laid out by `tree_sharding` (a no-op for leaves already laid out so). With several
     processes, a leaf that each process holds whole (loaded or computed alike in every process) becomes a global
@@ -63,6 +70,19 @@ def put_on_mesh(mesh, tree):
         return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
 
     return jax.tree.map(put, tree, tree_sharding(mesh, tree))
+
+
+def traced_on(mesh, fn):
+    """`fn` traced with `mesh` as the context mesh: what runs inside knows the platform and the axes it is built for
+    (`attention.program_platform`, the fused kernels' `shard_map`). Every jitted program of the model goes through
+    this, so a program compiled for another platform's devices makes that platform's choices."""
+
+    @functools.wraps(fn)
+    def on_mesh(*args, **kwargs):
+        with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):
+            return fn(*args, **kwargs)
+
+    return on_mesh
 
 
 def batch_sharding(mesh) -> NamedSharding:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 
 from unipr3d_jax.losses import mined_multi_similarity_loss, semi_hard_triplet_loss
-from unipr3d_jax.sharding import batch_sharding, replicated, tree_sharding
+from unipr3d_jax.sharding import batch_sharding, replicated, traced_on, tree_sharding
 from unipr3d_jax.training.optimizer import merge_variables, split_variables
 
 LOSSES = ("semi_hard_triplet", "multi_similarity")
@@ -88,8 +88,9 @@ def train_step(state: TrainState, batch: dict, *, model, loss_fn, optimizer, pat
 def compile_train_step(mesh, state: TrainState, **static) -> Callable:
     """`train_step` under jit with the state's sharding kept across steps and its buffers donated."""
     shardings = tree_sharding(mesh, state)
-    return jax.jit(functools.partial(train_step, **static), in_shardings=(shardings, batch_sharding(mesh)),
-                   out_shardings=(shardings, replicated(mesh)), donate_argnums=0)
+    return jax.jit(traced_on(mesh, functools.partial(train_step, **static)),
+                   in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)),
+                   donate_argnums=0)
 
 
 def new_state(variables: dict, optimizer, paths, seed: int) -> TrainState:
