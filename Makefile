@@ -1,4 +1,5 @@
-# Two commands on a fresh machine: `make demo` and `make test`. Both create .venv and install the project first.
+# Two commands on a fresh machine: `make demo` and `make test`. Both create .venv and install the project first, with
+# the planner's TPU and GPU compilers (its tests compile for them; the pins follow jax, so the extras stay out of dev).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -8,7 +9,7 @@ PY := $(VENV)/bin/python
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,plan-tpu,plan-gpu]'
 	touch $@
 
 demo: $(VENV)/.installed

@@ -51,7 +51,7 @@ def _run(installed, script, *args):
 
 
 @pytest.mark.parametrize("script", ["unipr3d-eval", "unipr3d-demo", "unipr3d-convert", "unipr3d-search",
-                                    "unipr3d-extract", "unipr3d-train"])
+                                    "unipr3d-extract", "unipr3d-train", "unipr3d-plan"])
 def test_every_console_script_starts(installed, script):
     finished = _run(installed, script, "--help")
     assert finished.returncode == 0, finished.stderr[-2000:]
@@ -65,6 +65,13 @@ def test_training_recipes_run_by_name(installed, recipe):
         finished.stderr[-2000:]
     unknown = _run(installed, "unipr3d-train", "--config", "seq6")
     assert unknown.returncode == 2 and "seq6: no such config file, nor one of the packaged recipes" in unknown.stderr
+
+
+def test_planner_reads_its_packaged_target_facts(installed):
+    finished = _run(installed, "unipr3d-plan", "--config", "eval", "--target", "tpu9:1")
+    assert finished.returncode == 2, finished.stderr[-2000:]
+    assert "unknown chip 'tpu9'; known: ['v5e:<topology>', 'v5p:<topology>', 'v6e:<topology>', 'h100:<count>', " \
+           "'a100-80:<count>', 'rtx4090:<count>']" in finished.stderr
 
 
 def test_eval_uses_its_packaged_defaults_on_precomputed_descriptors(installed):

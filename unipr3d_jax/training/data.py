@@ -21,6 +21,19 @@ KINDS = ("msls", "gsv_cities")
 SOURCES = ("folder", "tfds")  # where the images come from: data.root, or a TFDS build in data.tfds_dir
 
 
+def batch_shapes(config, global_batch: int) -> dict[str, jax.ShapeDtypeStruct]:
+    """The arrays of one global micro-batch as the train step receives them (data.kind's layout above)."""
+    height, width = config.image_size
+    if config.kind == "msls":
+        group, frames = 1 + config.num_positives + config.num_negatives, config.sequence_length
+    else:
+        group, frames = config.images_per_place, 1
+    shapes = {"images": jax.ShapeDtypeStruct((global_batch, group, frames, height, width, 3), np.float32)}
+    if config.kind == "gsv_cities":  # int64 labels become JAX's int32
+        shapes["labels"] = jax.ShapeDtypeStruct((global_batch, group), np.int32)
+    return shapes
+
+
 class TrainingData:
     """The configured training set (read once) and its epochs."""
 

@@ -25,7 +25,7 @@ from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.model import UniPR3D, init_unipr3d
-from unipr3d_jax.sharding import global_batch, initialize_distributed, make_mesh, put_on_mesh, tree_sharding
+from unipr3d_jax.sharding import abstract_on_mesh, global_batch, initialize_distributed, make_mesh, put_on_mesh
 from unipr3d_jax.training import mining
 from unipr3d_jax.training.checkpoints import CheckpointReadError, StopRequest, TrainCheckpoints
 from unipr3d_jax.training.data import TrainingData
@@ -73,6 +73,23 @@ def stage_producing(stages: list[Stage], step: int) -> Stage:
     return next((s for s in stages if s.start <= max(step - 1, 0) < s.end), stages[-1])
 
 
+def stage_optimizer(config, stage: Stage, steps_per_epoch: int):
+    """(the optimiser of a stage, its learning-rate schedule per update)."""
+    o = config.optimizer.copy_and_resolve_references()
+    o.total_steps = o.total_steps or -(-(stage.end - stage.start) // config.grad_accumulation)
+    schedule = learning_rate_schedule(o, max(1, round(steps_per_epoch / config.grad_accumulation)))
+    return make_optimizer(o, schedule, config.grad_accumulation), schedule
+
+
+def abstract_state(mesh, model_config: UniPR3DConfig, optimizer, stage: Stage) -> tuple[TrainState, frozenset]:
+    """(the shapes, dtypes and shardings of a train state of `stage` on `mesh`, without computing it; the paths of
+    the variables it trains)."""
+    variables = jax.eval_shape(lambda: init_unipr3d(model_config, jax.random.PRNGKey(0))[1])
+    paths = trainable_paths(variables, stage.trainable)
+    like = jax.eval_shape(lambda: new_state(variables, optimizer, paths, 0))
+    return abstract_on_mesh(mesh, like), paths
+
+
 class Run:
     """One training run in a workdir (fresh or resumed)."""
 
@@ -107,13 +124,7 @@ class Run:
 
     # --- state -------------------------------------------------------------------------------------------------
     def _optimizer(self, stage: Stage):
-        o = self.config.optimizer
-        updates = -(-(stage.end - stage.start) // self.config.grad_accumulation)
-        o = o.copy_and_resolve_references()
-        o.total_steps = o.total_steps or updates
-        steps_per_epoch = self.data.steps_per_epoch / self.config.grad_accumulation
-        schedule = learning_rate_schedule(o, max(1, round(steps_per_epoch)))
-        return make_optimizer(o, schedule, self.config.grad_accumulation), schedule
+        return stage_optimizer(self.config, stage, self.data.steps_per_epoch)
 
     def _start(self):
         """(model config, state, data position) from the latest checkpoint, or fresh."""
@@ -149,11 +160,7 @@ class Run:
         model_config = config_from_json(model_config_path)
         stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
-        abstract_vars = jax.eval_shape(lambda: init_unipr3d(model_config, jax.random.PRNGKey(0))[1])
-        paths = trainable_paths(abstract_vars, stage.trainable)
-        like = jax.eval_shape(lambda: new_state(abstract_vars, optimizer, paths, 0))
-        like = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), like,
-                            tree_sharding(self.mesh, like))
+        like, _ = abstract_state(self.mesh, model_config, optimizer, stage)
         state, position = self.checkpoints.restore(step, like)
         _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
         return model_config, state, position

@@ -67,10 +67,10 @@ def load_unipr3d(src: str | os.PathLike, stored_lora: str = "apply", lora_alpha:
     return UniPR3D(config), variables
 
 
-def inference_compute_dtype() -> str:
-    """The default compute dtype of loaded models: bfloat16 (with float32 parameters) on GPUs and TPUs, float32 on
-    CPU, where bfloat16 matmuls are no faster and the parity tests run."""
-    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+def inference_compute_dtype(platform: str | None = None) -> str:
+    """The default compute dtype of loaded models on `platform` (default: JAX's backend): bfloat16 (with float32
+    parameters) on GPUs and TPUs, float32 on CPU, where bfloat16 matmuls are no faster and the parity tests run."""
+    return "float32" if (platform or jax.default_backend()) == "cpu" else "bfloat16"
 
 
 def _load(src: Path, kind: type, overrides: dict):

@@ -1,0 +1,216 @@
+"""The planner (python -m unipr3d_jax.plan) with XLA's real TPU and GPU compilers on this CPU: the recipes' train
+step and eval's forward pass built as the runs build them, compiled for compile-only TPU v5e and H100 devices, with
+the fused attention kernels in the compiled programs, parameters laid out as the recipe says, memory that grows with
+the batch, a program too big for the chip as a verdict; the largest-batch search; cuDNN attention's padding against
+XLA's attention. The compilers come with the extras plan-tpu and plan-gpu; a test whose compiler is missing is
+skipped naming its extra."""
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec
+
+from unipr3d_jax import attention
+from unipr3d_jax.config import tiny_unipr3d
+from unipr3d_jax.config_files import load_config_file
+from unipr3d_jax.plan import compiled as compiled_module
+from unipr3d_jax.plan.compiled import Verdict, compile_for, find_batch
+from unipr3d_jax.plan.programs import build
+from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, TargetError, compiler_installed, resolve
+from unipr3d_jax.weights.model_dir import CONFIG_FILE, config_to_json
+
+needs_tpu = pytest.mark.skipif(not compiler_installed("tpu"),
+                               reason=f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
+needs_gpu = pytest.mark.skipif(not compiler_installed("gpu"),
+                               reason=f"XLA's GPU compiler is not installed: pip install 'unipr3d-jax[{GPU_EXTRA}]'")
+
+
+def _recipe(spec: str, **changes):
+    config = load_config_file(spec)
+    for key, value in changes.items():
+        section = config
+        *parents, last = key.split(".")
+        for parent in parents:
+            section = section[parent]
+        section[last] = value
+    return config
+
+
+def _tiny_eval(tmp_path, **changes):
+    """eval's config for the tiny model (the planner reads only a model directory's config.json)."""
+    (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
+    return _recipe("configs/eval.py", checkpoint=str(tmp_path), sequence_length=3, **changes)
+
+
+def _state_bytes_per_device(program) -> int:
+    """The train state's bytes on one device, from the shardings the program was given."""
+    state = program.args[0]
+    return sum(math.prod(x.sharding.shard_shape(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(state))
+
+
+@pytest.mark.slow
+@needs_tpu
+def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_path):
+    target = resolve("v5e:2x2")
+    assert target.count == 4 and target.platform == "tpu" and target.memory_bytes == 16 * 2 ** 30
+    config = _recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash"})
+    replicated = build(config, target.devices, 4)
+    with pytest.raises(compiled_module.ProgramDoesNotCompile, match="jax_default_matmul_precision='highest'"):
+        compile_for(target, replicated)  # the tests' precision
+    with jax.default_matmul_precision(None):  # the runs' own
+        verdict = compile_for(target, replicated)
+    assert verdict.fits and not verdict.message
+    assert {"splash_mha_fwd_segmented_residuals", "splash_mha_dq_segmented_no_residuals",
+            "splash_mha_dkv_segmented_no_residuals"} <= set(verdict.fused_calls)
+    assert verdict.flops > 0 and verdict.estimated_seconds > 0
+    assert all("model" not in x.sharding.spec for x in jax.tree.leaves(replicated.args[0]))  # mesh.model=1
+
+    split = build(_recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash",
+                                                          "mesh.model": 2}), target.devices, 4)
+    with jax.default_matmul_precision(None):
+        split_verdict = compile_for(target, split)
+    assert split_verdict.fits and split_verdict.fused_calls == verdict.fused_calls
+    state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(split.args[0]))
+    assert _state_bytes_per_device(split) < 0.6 * state_bytes  # the 2-D weights are halved over the model axis
+    qkv = split.args[0].variables["params"]["aggregator"]["frame_blocks_0"]["attn"]["qkv"]["kernel"]
+    assert qkv.shape == (64, 192) and qkv.sharding.spec == PartitionSpec(None, "model")  # its larger dimension
+    assert split.args[1]["images"].sharding.spec == PartitionSpec("data")
+
+
+@pytest.mark.slow
+@needs_tpu
+def test_eval_forward_on_tpu_grows_with_the_batch_and_too_big_is_a_verdict(tmp_path):
+    target = resolve("v5e:1x1")
+    small, large = (compile_for(target, build(_tiny_eval(tmp_path), target.devices, batch)) for batch in (1, 2))
+    assert small.fits and large.fits and small.compute_dtype == "bfloat16"  # eval's default off CPU
+    assert small.fused_calls == () and small.attention == "default"  # XLA's attention on TPU today
+    assert large.temp_bytes > 1.5 * small.temp_bytes
+    # 392x518 frames: XLA's attention holds a (5,205 x 5,205) score matrix per head and sequence
+    huge = compile_for(target, build(_tiny_eval(tmp_path, image_size=(392, 518)), target.devices, 256))
+    assert not huge.fits and "RESOURCE_EXHAUSTED" in huge.message and huge.total_bytes is None
+
+
+@pytest.mark.slow
+@needs_gpu
+def test_tiny_train_step_and_eval_forward_on_two_h100s_with_cudnn(tmp_path):
+    target = resolve("h100:2")
+    assert target.count == 2 and target.platform == "gpu"
+    assert target.usable_bytes == int(0.75 * target.memory_bytes)  # JAX's default memory fraction
+    program = build(_recipe("configs/single_gsv.py:tiny"), target.devices, 2)
+    train = compile_for(target, program)
+    assert train.fits and train.program == "train_step" and train.attention == "default" and train.fused_calls == ()
+    state, batch = program.args  # replicated state, half the batch on each device
+    state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
+    assert train.argument_bytes == state_bytes + sum(x.size * x.dtype.itemsize for x in batch.values()) // 2
+    assert train.alias_bytes == state_bytes  # the donated state
+    small, large = (compile_for(target, build(_tiny_eval(tmp_path, attention_implementation="cudnn"),
+                                              target.devices, batch)) for batch in (3, 8))
+    assert small.batch_size == 4  # rounded up to the data axis, as the Describer does
+    assert any("fmha" in call for call in small.fused_calls) and small.fits
+    assert large.temp_bytes > 1.25 * small.temp_bytes
+    float32 = _tiny_eval(tmp_path, attention_implementation="cudnn", compute_dtype="float32")
+    with pytest.raises(compiled_module.ProgramDoesNotCompile, match="bfloat16 or float16"):
+        compile_for(target, build(float32, target.devices, 2))
+
+
+def test_find_batch_follows_the_memory_line_and_bisects_without_one(monkeypatch):
+    """The search alone, with a stand-in compiler whose programs fit up to a batch of 44 (4 devices): with memory
+    linear in the batch (100 + 10 bytes a row, 540 usable) it takes four compiles from 8; with no memory numbers
+    (the TPU compiler's RESOURCE_EXHAUSTED) it doubles and bisects."""
+    class FakeTarget:
+        count, name, devices, usable_bytes = 4, "fake:4", (), 540
+
+    compiled_batches, linear = [], [True]
+
+    def fake_compile(target, batch):
+        compiled_batches.append(batch)
+        total = 100 + 10 * batch if linear[0] else None
+        return Verdict("eval_forward", target.name, 4, batch, batch, "float32", "xla", 0.0, batch <= 44,
+                       total_bytes=total)
+
+    monkeypatch.setattr(compiled_module, "compile_for", fake_compile)
+    monkeypatch.setattr(compiled_module, "build", lambda config, devices, batch: batch)
+    config = _recipe("configs/eval.py")
+    largest, verdicts = find_batch(config, FakeTarget(), 8)
+    assert largest == 44 and compiled_batches == [8, 16, 44, 48] and len(verdicts) == 4
+    compiled_batches.clear()
+    assert find_batch(config, FakeTarget(), 8, known=verdicts[:1])[0] == 44 and compiled_batches == [16, 44, 48]
+    compiled_batches.clear()
+    assert find_batch(config, FakeTarget(), 100)[0] == 44 and compiled_batches == [100, 48, 44]
+    linear[0] = False
+    compiled_batches.clear()
+    assert find_batch(config, FakeTarget(), 8)[0] == 44 and compiled_batches == [8, 16, 32, 64, 48, 40, 44]
+    monkeypatch.setattr(compiled_module, "compile_for",
+                        lambda t, batch: dataclasses.replace(fake_compile(t, batch), fits=False))
+    compiled_batches.clear()
+    assert find_batch(config, FakeTarget(), 8)[0] is None and compiled_batches == [8, 4]
+
+
+def test_cudnn_padding_and_masks_equal_xla_attention(monkeypatch):
+    """cuDNN refuses odd token counts in training: the padded call (run here by XLA's attention in cuDNN's place)
+    gives exactly unpadded attention, with and without a key mask; float32 is refused."""
+    seen = []
+
+    def stand_in(q, k, v, mask=None, **lengths):
+        seen.append((q.shape[1], k.shape[1], sorted(lengths)))
+        if lengths:
+            return jax.nn.dot_product_attention(q, k, v, implementation="xla", **lengths)
+        return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla")
+
+    monkeypatch.setattr(attention, "_cudnn_kernel", stand_in)
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.normal(size=(2, 45, 3, 16)), jnp.bfloat16) for _ in range(3))
+    keys = jnp.asarray(rng.uniform(size=(2, 1, 1, 45)) > 0.4).at[..., 0].set(True)
+    for mask in (None, keys):
+        expected = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla").astype(jnp.float32)
+        padded = attention.cudnn_attention(q, k, v, mask).astype(jnp.float32)
+        np.testing.assert_allclose(padded, expected, atol=2e-2)
+    assert seen == [(46, 46, ["key_value_seq_lengths", "query_seq_lengths"]), (46, 46, [])]
+    with pytest.raises(ValueError, match="compute_dtype='bfloat16'"):
+        attention.cudnn_attention(*(x.astype(jnp.float32) for x in (q, k, v)))
+
+
+@needs_tpu
+def test_fused_kernel_of_another_platform_is_refused_naming_the_setting():
+    target = resolve("v5e:1x1")
+    config = _recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "cudnn"})
+    with pytest.raises(compiled_module.ProgramDoesNotCompile, match="'cudnn' is a gpu kernel; this program is "
+                                                                   "built for tpu"):
+        compile_for(target, build(config, target.devices, 2))
+
+
+def test_targets_are_refused_by_name():
+    for name, words in (("v5e", "expected CHIP:TOPOLOGY"), ("a100-80:0", "positive integer"),
+                        ("tpu9:2x2", "unknown chip 'tpu9'")):
+        with pytest.raises(TargetError, match=words):
+            resolve(name)
+
+
+@pytest.mark.slow
+def test_command_prints_the_table_and_writes_json(tmp_path):
+    """The command end to end: eval's forward for the tiny model on one v5e chip, its row on stdout and in the
+    JSON; a bad target is one line and exit status 2."""
+    if not compiler_installed("tpu"):
+        pytest.skip(f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
+    (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
+    out = tmp_path / "plan.json"
+    command = [sys.executable, "-m", "unipr3d_jax.plan", "--config", "eval", f"--config.checkpoint={tmp_path}",
+               "--config.sequence_length=2", "--config.image_size=(56, 70)"]
+    run = subprocess.run(command + ["--target", "v5e:1x1", "--batch-size", "3", "--json", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    row = next(line for line in run.stdout.splitlines() if line.startswith("eval eval_forward"))
+    assert row.startswith("eval eval_forward | v5e:1x1 | 3 | bfloat16 | default |") and "| yes |" in row
+    result = json.loads(out.read_text())
+    verdict, = result["verdicts"]
+    assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6
+    assert verdict["flops"] > 0 and 0 < verdict["mfu"] < 1 and result["machine"]["versions"]["libtpu"]
+    bad = subprocess.run(command + ["--target", "v9:1"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "unknown chip 'v9'" in bad.stderr.strip().splitlines()[-1]

@@ -1,0 +1,115 @@
+"""The planner's verdicts as a table on the terminal and as JSON, with the versions and the machine that made them."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import jax
+
+from unipr3d_jax.attention import FUSED_KERNEL_PLATFORM
+from unipr3d_jax.plan.compiled import Verdict, compile_for, find_batch, program_flops
+from unipr3d_jax.plan.programs import build, with_attention
+from unipr3d_jax.plan.targets import Target, resolve
+
+GIB = 2 ** 30
+
+
+def plan(config, config_name: str, target_names, batch_size: int | None, search: bool) -> dict:
+    """Compiles the config's program for every target (and searches the largest batch with `search`), printing
+    each verdict as it comes; the whole result for `write_json`."""
+    rows, largest = [], {}
+    targets = [resolve(name) for name in target_names]  # every name checked before minutes of compiling
+    print(header(), flush=True)
+    for target in targets:
+        _say(f"compiling {config_name} for {target.name} ({target.count} x {target.chip}) ...")
+        verdict = compile_for(target, build(config, target.devices, batch_size))
+        if verdict.attention in FUSED_KERNEL_PLATFORM:  # the kernels' custom calls count no FLOPs
+            same_with_xla = build(with_attention(config, "xla"), target.devices, verdict.batch_size)
+            verdict = dataclasses.replace(verdict, flops=program_flops(same_with_xla.function.lower(
+                *same_with_xla.args)))
+        rows.append(dict(dataclasses.asdict(verdict), config=config_name, mfu=mfu(verdict, target)))
+        print(table_row(config_name, verdict, target), flush=True)
+        if search:
+            found, tried = find_batch(config, target, verdict.batch_size, known=(verdict,),
+                                      on_verdict=lambda v, t=target: print(table_row(config_name, v, t), flush=True))
+            largest[target.name] = {"largest_batch": found, "tried": [dataclasses.asdict(v) for v in tried]}
+            _say(f"{config_name} on {target.name}: largest batch that fits: {found if found else 'none'}")
+    return {"config": config_name, "verdicts": rows, "largest_batch": largest, "machine": machine(),
+            "date": datetime.date.today().isoformat()}
+
+
+def mfu(verdict: Verdict, target: Target) -> float | None:
+    """The program's FLOPs per device over the compiler's own estimate of its time, as a fraction of the chip's
+    peak: an upper bound on its model FLOPs utilisation. TPU only (GPU compiles give no estimate), and not with a
+    fused kernel, whose time the estimate does not know."""
+    peak = target.peak_flops.get("bfloat16")  # TPU matmuls run on the bfloat16 MXUs at the default precision
+    if (target.platform != "tpu" or verdict.attention in FUSED_KERNEL_PLATFORM or not verdict.flops
+            or not verdict.estimated_seconds or not peak):
+        return None
+    return verdict.flops / verdict.devices / verdict.estimated_seconds / peak
+
+
+COLUMNS = ("program", "target", "batch", "dtype", "attention", "args GiB", "temp GiB", "total GiB", "usable GiB",
+           "fits", "TFLOP/step", "est. s", "MFU bound", "compile s")
+
+
+def header() -> str:
+    return " | ".join(COLUMNS)
+
+
+def table_row(config_name: str, v: Verdict, target: Target) -> str:
+    def gib(x):
+        return "-" if x is None else f"{x / GIB:.2f}"
+
+    bound = mfu(v, target)
+    cells = (f"{config_name} {v.program}", v.target, str(v.batch_size), v.compute_dtype,
+             v.attention + (f" [{', '.join(v.fused_calls)}]" if v.fused_calls else ""),
+             gib(v.argument_bytes), gib(v.temp_bytes), gib(v.total_bytes), gib(v.usable_bytes),
+             "yes" if v.fits else ("no (compiler)" if v.message else "no"),
+             "-" if v.flops is None else f"{v.flops / 1e12:.2f}",
+             "-" if v.estimated_seconds is None else f"{v.estimated_seconds:.3f}",
+             "-" if bound is None else f"{bound:.0%}", f"{v.compile_seconds:.0f}")
+    return " | ".join(cells)
+
+
+def machine() -> dict:
+    versions = {}
+    for package in ("jax", "jaxlib", "libtpu", "jax-cuda12-plugin", "nvidia-cudnn-cu12"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"host": platform.node(), "processor": _processor(), "cpus": _cpus(), "python": platform.python_version(),
+            "versions": versions, "backend": jax.default_backend()}
+
+
+def _processor() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def write_json(path: str, result: dict) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(result, indent=2) + "\n")
+    _say(f"wrote {path}")
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
