@@ -43,6 +43,27 @@ def each(make_row):
     return lambda records: [make_row(r) for r in records]
 
 
+def _over_the_chip(message: str) -> str:
+    """libtpu's RESOURCE_EXHAUSTED in short: what the temporaries need against the HBM it has."""
+    found = re.search(r"HLO temporaries \(([\d.]+)G\) exceeds available HBM \(([\d.]+)G\)", message)
+    return f"temporaries {found[1]} GiB > {found[2]} GiB (compiler)" if found else "over the chip (compiler)"
+
+
+def _plan_cells(r: dict) -> list[str]:
+    if "error" in r:
+        return ["-"] * 10 + [f"does not compile: {r['error']}"]
+    kernel = r["attention"] if r["attention"] != "default" else "XLA (default)"
+    if r["fused_calls"]:
+        kernel += " (in the program)"
+    memory = f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else _over_the_chip(r["compiler_message"])
+    largest = ("none" if r["largest_batch"] is None else str(r["largest_batch"])) if r["searched"] else "-"
+    return [str(r["batch"]), r["dtype"], kernel, memory, f"{r['usable_gib']:.1f} GiB", "yes" if r["fits"] else "**no**",
+            largest, "-" if r["tflop_per_step"] is None else f"{r['tflop_per_step']:,.1f}",
+            *(["-", "-"] if not (r["estimated_s"] or 0) > 0 else  # libtpu's negative times are no estimate
+              [ms(1000 * r["estimated_s"]), "-" if r["mfu_bound"] is None else percent(r["mfu_bound"])]),
+            seconds(r["compile_s"])]
+
+
 # name -> (result files, headers, rows from the records); files are read in order and their records concatenated.
 TABLES = {
     "attention-vs-torch": (["attention_vs_torch"], [
@@ -129,6 +150,11 @@ TABLES = {
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
                    f"{r['peak_rss_GB']:.2f} GB", f"{r['peak_over_checkpoint']:.2f}", f"{r['convert_s']:.0f} s"])),
+    "plan": (["plan"], [
+        "program", "target", "batch", "compute", "attention", "memory per device", "usable", "fits", "largest batch",
+        "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
+        each(lambda r: [r["config"].split(":")[0] + (" train step" if r.get("program") == "train_step" else
+                                                      " forward"), r["target"], *_plan_cells(r)])),
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
                    each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
                                    seconds(r["per_million_images_s"]) if r.get("per_million_images_s") else "-"])),

@@ -51,26 +51,29 @@ def compile_for(target: Target, program: Program) -> Verdict:
     base = dict(program=program.name, target=target.name, devices=target.count, batch_size=program.batch_size,
                 images_per_batch=program.images_per_batch, compute_dtype=program.compute_dtype,
                 attention=program.attention, usable_bytes=target.usable_bytes)
-    start = time.perf_counter()
+    start, lowered = time.perf_counter(), None
     try:
         lowered = program.function.lower(*program.args)
         compiled = lowered.compile(dict(target.compiler_options))
     except Exception as error:  # XlaRuntimeError, or JAX's own refusals while lowering
         seconds = time.perf_counter() - start
         text = str(error)
-        if _OUT_OF_MEMORY.search(text):
-            return Verdict(**base, compile_seconds=seconds, fits=False, message=_compiler_lines(text))
+        if lowered is not None and _OUT_OF_MEMORY.search(text):
+            return Verdict(**base, compile_seconds=seconds, fits=False, flops=program_flops(lowered),
+                           message=_compiler_lines(text))
         raise ProgramDoesNotCompile(f"{program.name} does not compile for {target.name}: "
                                     f"{type(error).__name__}: {_compiler_lines(text)}") from None
     seconds = time.perf_counter() - start
     memory = compiled.memory_analysis()
     total = (memory.argument_size_in_bytes + memory.output_size_in_bytes - memory.alias_size_in_bytes
              + memory.temp_size_in_bytes + memory.generated_code_size_in_bytes)
-    cost = compiled.cost_analysis() or {}  # TPU: the compiler's time estimate; GPU: none
+    estimate = (compiled.cost_analysis() or {}).get("optimal_seconds")  # TPU only
+    if estimate is not None and not estimate > 0:  # libtpu answers negative times for some full-size programs
+        estimate = None
     return Verdict(**base, compile_seconds=seconds, fits=total <= target.usable_bytes,
                    argument_bytes=memory.argument_size_in_bytes, output_bytes=memory.output_size_in_bytes,
                    alias_bytes=memory.alias_size_in_bytes, temp_bytes=memory.temp_size_in_bytes, total_bytes=total,
-                   flops=program_flops(lowered), estimated_seconds=cost.get("optimal_seconds"),
+                   flops=program_flops(lowered), estimated_seconds=estimate,
                    fused_calls=fused_calls(compiled.as_text()))
 
 

@@ -1,0 +1,121 @@
+"""The recipes against the machines they are meant for, by `python -m unipr3d_jax.plan` (compile-only, on this
+CPU): the seq5 and GSV train steps and eval's forward pass on TPU v5e and v5p slices, 8 x H100, one A100 80 GB and
+one RTX 4090, each with XLA's attention (today's default there) and with the platform's fused kernel.
+
+    python benchmarks/plan.py                      # every case (hours on 2 cores; --missing resumes)
+    python benchmarks/plan.py --only eval --only rtx4090   # the cases whose name holds every word given
+
+Each case runs the command itself and its verdicts are merged into results/plan.json (cases run earlier are kept),
+rendered by `python benchmarks/tables.py` as the "plan" table of benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")  # the machine's description: this CPU, not a CUDA plugin's check
+
+from common import RESULTS, report  # noqa: E402
+
+GIB = 2 ** 30
+CUDNN = "--config.model.backbone.attention_implementation=cudnn"
+SPLASH = "--config.model.backbone.attention_implementation=splash"
+EVAL_CUDNN, EVAL_SPLASH = "--config.attention_implementation=cudnn", "--config.attention_implementation=splash"
+
+# (config, target, batch (None: the config's), settings, search the largest batch); the train recipes' batches
+# are rounded to the data axis where it has more devices than the recipe's batch divides. A train step takes
+# minutes to compile, so the search runs where a fit is in reach (memory scales with the batch: seq5 at batch 3
+# needs some 30 times an A100).
+CASES = [
+    ("eval", "rtx4090:1", None, (), True), ("eval", "rtx4090:1", None, (EVAL_CUDNN,), True),
+    ("eval", "h100:1", None, (), False), ("eval", "h100:1", None, (EVAL_CUDNN,), False),
+    ("seq5", "a100-80:1", None, (), False), ("seq5:bf16", "a100-80:1", None, (CUDNN,), False),
+    ("single_gsv", "a100-80:1", None, (), False), ("single_gsv:bf16", "a100-80:1", None, (CUDNN,), True),
+    ("eval", "v5e:2x4", None, (), False), ("eval", "v5e:2x4", None, (EVAL_SPLASH,), False),
+    ("seq5", "v5e:2x4", 8, (), False), ("seq5:bf16", "v5e:2x4", 8, (SPLASH,), False),
+    ("single_gsv", "v5e:2x4", 16, (), False), ("single_gsv:bf16", "v5e:2x4", 16, (SPLASH,), False),
+    ("seq5", "h100:8", 8, (), False), ("seq5:bf16", "h100:8", 8, (CUDNN,), False),
+    ("single_gsv", "h100:8", 16, (), False), ("single_gsv:bf16", "h100:8", 16, (CUDNN,), False),
+    ("eval", "v5p:2x2x1", None, (), False), ("eval", "v5p:2x2x1", None, (EVAL_SPLASH,), False),
+    ("seq5", "v5p:2x2x1", 4, (), False), ("seq5:bf16", "v5p:2x2x1", 4, (SPLASH,), False),
+    ("single_gsv", "v5p:2x2x1", 16, (), False), ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH,), False),
+]
+
+
+def case_name(config: str, target: str, settings: tuple) -> str:
+    kernel = next((s.rsplit("=", 1)[1] for s in settings if "attention_implementation" in s), "default")
+    return f"{config} {target} {kernel}"
+
+
+def run_case(config: str, target: str, batch: int | None, settings: tuple, search: bool) -> dict:
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "plan.json"
+        command = [sys.executable, "-m", "unipr3d_jax.plan", "--config", config, "--target", target,
+                   "--json", str(out), *settings]
+        command += [f"--batch-size={batch}"] if batch else []
+        command += ["--find-batch"] if search else []
+        print("$", " ".join(command[1:]), flush=True)
+        run = subprocess.run(command, capture_output=True, text=True)
+        table_lines = [line for line in run.stdout.splitlines() if " | " in line]
+        print("\n".join(table_lines[1:]), flush=True)
+        if run.returncode != 0:
+            error = run.stderr.strip().splitlines()[-1] if run.stderr.strip() else f"exit status {run.returncode}"
+            return {"case": case_name(config, target, settings), "config": config, "target": target,
+                    "error": error}
+        result = json.loads(out.read_text())
+    verdict = result["verdicts"][0]
+    found = result["largest_batch"].get(target, {}).get("largest_batch") if search else None
+    versions = result["machine"]["versions"]
+
+    def gib(key):
+        return None if verdict[key] is None else verdict[key] / GIB
+
+    return {"case": case_name(config, target, settings), "config": config, "program": verdict["program"],
+            "target": target, "devices": verdict["devices"], "batch": verdict["batch_size"],
+            "images_per_batch": verdict["images_per_batch"], "dtype": verdict["compute_dtype"],
+            "attention": verdict["attention"], "fused_calls": verdict["fused_calls"],
+            "argument_gib": gib("argument_bytes"), "temp_gib": gib("temp_bytes"), "total_gib": gib("total_bytes"),
+            "usable_gib": verdict["usable_bytes"] / GIB, "fits": verdict["fits"], "searched": search,
+            "largest_batch": found, "tflop_per_step": None if verdict["flops"] is None else verdict["flops"] / 1e12,
+            "estimated_s": verdict["estimated_seconds"], "mfu_bound": verdict["mfu"],
+            "compile_s": verdict["compile_seconds"], "compiler_message": verdict["message"],
+            "jax": versions.get("jax"), "libtpu": versions.get("libtpu"),
+            "cuda_plugin": versions.get("jax-cuda12-plugin"), "date": result["date"]}
+
+
+def _save(path: Path, kept: dict) -> None:
+    RESULTS.mkdir(exist_ok=True)
+    previous = json.loads(path.read_text()) if path.is_file() else {}
+    path.write_text(json.dumps({"machine": previous.get("machine", {}), "results": list(kept.values())}, indent=2)
+                    + "\n")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", action="append", default=[], help="run the cases whose name holds this word")
+    parser.add_argument("--missing", action="store_true", help="only the cases results/plan.json does not hold")
+    args = parser.parse_args()
+    path = RESULTS / "plan.json"
+    kept = {r["case"]: r for r in json.loads(path.read_text())["results"]} if path.is_file() else {}
+    for config, target, batch, settings, search in CASES:
+        name = case_name(config, target, settings)
+        if all(word in name for word in args.only) and not (args.missing and name in kept):
+            kept[name] = run_case(config, target, batch, settings, search)
+            kept[name]["recorded"] = datetime.datetime.now().isoformat(timespec="seconds")
+            _save(path, kept)  # a long run keeps what it has
+    order = [case_name(c, t, s) for c, t, _, s, _ in CASES]
+    rows = sorted(kept.values(), key=lambda r: order.index(r["case"]) if r["case"] in order else len(order))
+    report("plan", rows, ["case", "batch", "total_gib", "usable_gib", "fits", "largest_batch", "tflop_per_step",
+                          "estimated_s", "mfu_bound", "compile_s", "error"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
