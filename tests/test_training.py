@@ -1,6 +1,7 @@
 """Training end to end on generated street worlds in the real MSLS and GSV-Cities layouts: exact resume after a
 SIGKILL, the loss falling, stages, cached mining, validation, export, and configs that fail before compiling."""
 
+import collections
 import os
 import shutil
 import signal
@@ -13,13 +14,14 @@ import jax
 import numpy as np
 import pytest
 from flax import traverse_util
+from jax._src.array import ArrayImpl
 
 from jax_processes import jax_process_env
 from unipr3d_jax import load_backbone, load_unipr3d
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
 from unipr3d_jax.training.checkpoints import TrainCheckpoints
-from unipr3d_jax.training.loop import Run
+from unipr3d_jax.training.loop import PendingMetrics, Run, TrainingDiverged
 from unipr3d_jax.training.metrics_log import read_metrics
 from unipr3d_jax.training.model_init import initial_model
 from unipr3d_jax.training.settings import check_config
@@ -107,6 +109,65 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
     assert a.keys() == b.keys()
     for path in a:
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
+
+
+def _in_process_config(world, workdir, steps):
+    config = _load_config("configs/seq5.py", "tiny")
+    config.model.backbone.update(depth=1, dino_depth=1)
+    config.data.root = str(world / "msls")
+    config.data.cities = ("trondheim",)
+    config.workdir = str(workdir)
+    config.mesh.devices = 1
+    config.validation.dataset = ""
+    config.max_steps = steps
+    return config
+
+
+def _host_reads_by_step(monkeypatch) -> collections.Counter:
+    """How often a device array was read on the host during each step of a run (0: before the first). On CPU the
+    arrays are host memory and `jax.transfer_guard` sees no transfer, so the reads are counted where float(), int(),
+    bool() and jax.device_get read a jax.Array: its `_value`."""
+    reads, current = collections.Counter(), [0]
+    value, add = ArrayImpl._value, PendingMetrics.add
+    monkeypatch.setattr(ArrayImpl, "_value", property(lambda self: (reads.update([current[0]]), value.fget(self))[1]))
+    monkeypatch.setattr(PendingMetrics, "add", lambda self, step, metrics: (
+        current.__setitem__(0, step), add(self, step, metrics))[1])
+    return reads
+
+
+@pytest.mark.slow
+def test_the_steady_loop_reads_nothing_from_the_devices_outside_its_sync_steps(world, tmp_path, monkeypatch):
+    config = _in_process_config(world, tmp_path / "run", 8)
+    config.log_every_steps, config.checkpoint.every_steps = 3, 5
+    flushed, flush = [], PendingMetrics.flush
+    monkeypatch.setattr(PendingMetrics, "flush", lambda self, record: (
+        flushed.append([step for step, _ in self._steps]), flush(self, record))[1])
+    reads = _host_reads_by_step(monkeypatch)
+    run = Run(config)
+    result = run.run()
+    run.close()
+    assert result["status"] == "finished"
+    assert flushed == [[1, 2, 3], [4, 5], [6], [7, 8]]  # logging at 3 and 6, checkpoint at 5, the end at 8
+    assert sorted(step for step in reads if step) == [3, 5, 6, 8]
+    assert [r["step"] for r in read_metrics(tmp_path / "run")] == [3, 6, 8]
+    assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir()) == [5, 8]
+
+
+@pytest.mark.slow
+def test_a_diverged_run_stops_at_the_step_that_diverged_before_saving_past_it(world, tmp_path, caplog):
+    config = _in_process_config(world, tmp_path / "run", 12)
+    config.optimizer.learning_rate = 1e30  # the first update overflows: every later loss is NaN and is skipped
+    config.grad_accumulation = 1
+    config.max_bad_steps = 2
+    config.log_every_steps, config.checkpoint.every_steps = 10, 2
+    run = Run(config)
+    with pytest.raises(TrainingDiverged, match="3 consecutive micro-batches .* stopped at step 4 without saving. "
+                                               r"The last checkpoint \(2\) is intact"):
+        run.run()
+    run.close()
+    assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir()) == [2]
+    assert [r.getMessage().split(":")[0] for r in caplog.records if "non-finite" in r.getMessage()] == [
+        "step 2", "step 3", "step 4"]
 
 
 @pytest.fixture

@@ -62,10 +62,14 @@ class TrainCheckpoints:
         self._last_saved = self._manager.latest_step()
         return target
 
+    def due(self, step: int) -> bool:
+        """Whether `save` at this step writes without being forced."""
+        return step % self._every == 0 and step != self._last_saved
+
     def save(self, step: int, state: TrainState, data_state: dict, force: bool = False) -> bool:
         """Starts a save (asynchronously) at every `every_steps`-th step, or when `force`d, unless this step is
         saved already; returns whether it did."""
-        if step == self._last_saved or not (force or step % self._every == 0):
+        if step == self._last_saved or not (force or self.due(step)):
             return False
         try:
             self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
@@ -101,20 +105,24 @@ class TrainCheckpoints:
 
 
 class StopRequest:
-    """Set by SIGTERM (or SIGINT); the loop checks it between steps, saves and stops."""
+    """Set by SIGTERM (or SIGINT); the loop asks between steps, saves and stops. Several processes must stop at the
+    same step, which takes a collective: they agree every `every` steps only."""
 
-    def __init__(self):
+    def __init__(self, every: int = 1):
         self.signal: int | None = None
+        self._every = every
         self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def _handle(self, signum, frame):
         self.signal = signum
 
-    def __bool__(self) -> bool:
-        if jax.process_count() > 1:  # every process must stop at the same step
-            from jax.experimental import multihost_utils
-            return bool(multihost_utils.process_allgather(self.signal is not None).any())
-        return self.signal is not None
+    def requested(self, step: int) -> bool:
+        if jax.process_count() == 1:
+            return self.signal is not None
+        if step % self._every:
+            return False
+        from jax.experimental import multihost_utils
+        return bool(multihost_utils.process_allgather(self.signal is not None).any())
 
     def restore_handlers(self) -> None:
         for s, handler in self._previous.items():

@@ -90,6 +90,32 @@ def abstract_state(mesh, model_config: UniPR3DConfig, optimizer, stage: Stage) -
     return abstract_on_mesh(mesh, like), paths
 
 
+class PendingMetrics:
+    """The metrics of the steps dispatched since the last sync step, still on the devices, and the window's wall
+    time; `flush` fetches them in one transfer and hands each step's to a callback in order."""
+
+    def __init__(self, schedule):
+        self._schedule = schedule
+        self._steps: list[tuple[int, dict]] = []
+        self.restart_clock()
+
+    def restart_clock(self) -> None:
+        self._started = time.perf_counter()
+
+    def add(self, step: int, metrics: dict) -> None:
+        self._steps.append((step, metrics))
+
+    def flush(self, record) -> None:
+        """record(step, metrics as numpy, learning rate of the next update, seconds per step) for each step."""
+        if not self._steps:
+            return
+        fetched = jax.device_get([metrics for _, metrics in self._steps])
+        seconds = (time.perf_counter() - self._started) / len(self._steps)
+        for (step, _), metrics in zip(self._steps, fetched):
+            record(step, metrics, float(jax.device_get(self._schedule(int(metrics["optimizer_step"])))), seconds)
+        self._steps.clear()
+
+
 class Run:
     """One training run in a workdir (fresh or resumed)."""
 
@@ -117,6 +143,7 @@ class Run:
         self.total_steps = self.stages[-1].end if not config.max_steps else min(config.max_steps,
                                                                                 self.stages[-1].end)
         self.log = MetricsLog(self.workdir)
+        self._postfix: dict = {}  # the progress bar's numbers, from the last step fetched
         self.validation = load_dataset(config.validation.dataset, config.validation.data_root,
                                        config.validation.sequence_length) if config.validation.dataset else None
         if jax.process_index() == 0:
@@ -165,10 +192,10 @@ class Run:
         _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
         return model_config, state, position
 
-    def _enter_stage(self, state: TrainState, stage: Stage, model):
+    def _enter_stage(self, state: TrainState, stage: Stage, model, step: int):
         optimizer, schedule = self._optimizer(stage)
         paths = trainable_paths(state.variables, stage.trainable)
-        if int(state.step) == stage.start and stage.index > 0:  # a new stage: fresh optimiser for its variables
+        if step == stage.start and stage.index > 0:  # a new stage: fresh optimiser for its variables
             trainable, _ = split_variables(state.variables, paths)
             state = put_on_mesh(self.mesh, state.replace(opt_state=jax.jit(optimizer.init)(trainable)))
         loss_fn = loss_function(self.config.loss, self.config.data.num_positives)
@@ -177,36 +204,46 @@ class Run:
 
     # --- loop --------------------------------------------------------------------------------------------------
     def run(self) -> dict:
+        """The steps run without waiting for the devices: their metrics stay there until a sync step (logging,
+        checkpoint, validation, stop, the last step) fetches them all, and the next batch goes to the devices while a
+        step runs."""
         model_config, state, position = self._start()
         model = UniPR3D(model_config)
         step = int(state.step)
-        stop = StopRequest()
+        stop = StopRequest(every=1 if jax.process_count() == 1 else self.config.log_every_steps)
         stage = next((s for s in self.stages if s.start <= step < s.end), self.stages[-1])
-        state, step_fn, schedule = self._enter_stage(state, stage, model)
+        state, step_fn, schedule = self._enter_stage(state, stage, model, step)
         iterator, position = self._epoch_iterator(position, model, state)
         bar = tqdm(total=self.total_steps, initial=step, desc="train", unit="step",
                    disable=jax.process_index() != 0)
+        window = PendingMetrics(schedule)
         status = FINISHED
         try:
+            if step < self.total_steps:
+                batch, iterator, position = self._next_batch(iterator, position, model, state)
             while step < self.total_steps:
                 if step == stage.end:
+                    window.flush(self._record)
                     stage = self.stages[stage.index + 1]
-                    state, step_fn, schedule = self._enter_stage(state, stage, model)
-                batch, iterator, position = self._next_batch(iterator, position, model, state)
-                start = time.perf_counter()
-                state, metrics = step_fn(state, global_batch(self.mesh, batch))
-                metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+                    state, step_fn, schedule = self._enter_stage(state, stage, model, step)
+                    window = PendingMetrics(schedule)
+                state, metrics = step_fn(state, batch)
                 step += 1
-                self._guard(state, metrics, step)
-                self._report(step, metrics, time.perf_counter() - start, schedule, int(state.skipped), bar)
-                position["iterator"] = iterator.get_state()
-                self.checkpoints.save(step, state, position)
-                if self._validation_due(step):
-                    self._validate(model, state, step)
-                if stop:
+                window.add(step, metrics)
+                bar.update(1)
+                stopping = stop.requested(step)
+                if stopping or self._sync_due(step):
+                    window.flush(self._record)  # before any checkpoint: none is saved past a diverged step
+                    bar.set_postfix(self._postfix)
+                    self.checkpoints.save(step, state, position, force=stopping)
+                    if self._validation_due(step):
+                        self._validate(model, state, step)
+                    window.restart_clock()  # a window's time is its steps', not the saves' or the validations'
+                if stopping:
                     status = INTERRUPTED
-                    self.checkpoints.save(step, state, position, force=True)
                     break
+                if step < self.total_steps:  # to the devices while the step runs
+                    batch, iterator, position = self._next_batch(iterator, position, model, state)
             else:
                 self.checkpoints.save(step, state, position, force=True)
             self.checkpoints.wait()
@@ -218,18 +255,21 @@ class Run:
             self._export(model_config, state)
         return {"status": status, "step": step, "skipped": int(state.skipped), "state": state, "model": model}
 
-    def _report(self, step: int, metrics: dict, seconds: float, schedule, skipped: int, bar) -> None:
-        """The progress bar every step; the metrics log every log_every_steps."""
-        lr = float(schedule(int(metrics["optimizer_step"])))  # what the next update will use
+    def _sync_due(self, step: int) -> bool:
+        return (step % self.config.log_every_steps == 0 or step == self.total_steps
+                or self.checkpoints.due(step) or self._validation_due(step))
+
+    def _record(self, step: int, metrics: dict, lr: float, seconds: float) -> None:
+        """One fetched step: the divergence guard, and the metrics log every log_every_steps."""
+        self._guard(metrics, step)
         images_per_second = self.data.images_per_step(self.config.batch_size) / seconds
+        self._postfix = dict(loss=f"{float(metrics['loss']):.4f}", lr=f"{lr:.2e}", s=f"{seconds:.2f}",
+                             img_s=f"{images_per_second:.1f}")
         if step % self.config.log_every_steps == 0 or step == self.total_steps:
             self.log.write(step, "train", dict(
                 loss=metrics["loss"], lr=lr, grad_norm=metrics["grad_norm"], step_seconds=seconds,
-                images_per_second=images_per_second, skipped=skipped,
-                **{k: v for k, v in metrics.items() if k not in ("loss", "grad_norm", "finite")}))
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(metrics['loss']):.4f}", lr=f"{lr:.2e}", s=f"{seconds:.2f}",
-                        img_s=f"{images_per_second:.1f}")
+                images_per_second=images_per_second,
+                **{k: v for k, v in metrics.items() if k not in ("loss", "grad_norm", "finite", "bad_streak")}))
 
     def _epoch_iterator(self, position: dict, model, state):
         mined = position.get("mined")
@@ -241,12 +281,15 @@ class Run:
         return iterator, dict(position, mined=mined)
 
     def _next_batch(self, iterator, position, model, state):
+        """(the next batch on the devices, the iterator, the data position after it), into the next epoch at the
+        end of one."""
         try:
-            return next(iterator), iterator, position
+            batch = next(iterator)
         except StopIteration:
             position = {"epoch": position["epoch"] + 1, "iterator": None, "mined": None}
             iterator, position = self._epoch_iterator(position, model, state)
-            return next(iterator), iterator, position
+            batch = next(iterator)
+        return global_batch(self.mesh, batch), iterator, dict(position, iterator=iterator.get_state())
 
     def _mine(self, model, state, epoch: int) -> list:
         c = self.config
@@ -255,12 +298,12 @@ class Run:
                                       c.mining.batch_size, c.seed, epoch)
         return mined.tolist()
 
-    def _guard(self, state: TrainState, metrics: dict, step: int) -> None:
+    def _guard(self, metrics: dict, step: int) -> None:
         if bool(metrics["finite"]):
             return
-        streak = int(state.bad_streak)
+        streak = int(metrics["bad_streak"])
         _log.warning("step %d: non-finite loss or gradients (loss=%s); update skipped (%d in a row, %d in all)",
-                     step, metrics["loss"], streak, int(state.skipped))
+                     step, metrics["loss"], streak, int(metrics["skipped"]))
         if streak > self.config.max_bad_steps:
             self.checkpoints.wait()
             raise TrainingDiverged(

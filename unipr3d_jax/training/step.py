@@ -81,7 +81,8 @@ def train_step(state: TrainState, batch: dict, *, model, loss_fn, optimizer, pat
         skipped=state.skipped + (~finite).astype(jnp.int32),
     )
     metrics = dict(metrics, loss=loss, finite=finite, grad_norm=optax.tree.norm(grads),
-                   optimizer_step=new_state.opt_state.gradient_step)
+                   optimizer_step=new_state.opt_state.gradient_step, bad_streak=new_state.bad_streak,
+                   skipped=new_state.skipped)
     return new_state, metrics
 
 
