@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from numerics import assert_same_neighbours
 
-from unipr3d_jax import init_unipr3d, tiny_unipr3d
+from unipr3d_jax import inference, init_unipr3d, tiny_unipr3d
 from unipr3d_jax.data.pipelines import LoadFrames
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.data.sequences import anchor_first
@@ -64,6 +64,22 @@ def test_single_images_on_eight_devices_equal_one_device(model_and_variables):
     again = eight(items[:5], frames)  # another pass of another length: no new compilation
     np.testing.assert_array_equal(again, ours[:5])
     assert eight.programs["forward"]._cache_size() == 1
+
+
+def test_each_batch_is_dispatched_before_the_one_before_it_is_gathered(model_and_variables, monkeypatch):
+    model, variables = model_and_variables
+    frames = Frames(7)
+    items = [(k,) for k in frames.frames]
+    describer = Describer(model, variables, make_mesh(1, jax.devices()[:1]), batch_size=3)
+    events, describe, gather = [], Describer._describe, inference.multihost_utils.process_allgather
+    monkeypatch.setattr(Describer, "_describe", lambda self, batch, *args: (
+        events.append(("dispatch", batch.start)), describe(self, batch, *args))[1])
+    monkeypatch.setattr(inference.multihost_utils, "process_allgather", lambda array, tiled: (
+        events.append(("gather", array.shape[0])), gather(array, tiled=tiled))[1])
+    ours = describer(items, frames)
+    assert events == [("dispatch", 0), ("dispatch", 3), ("gather", 3), ("dispatch", 6), ("gather", 3),
+                      ("gather", 3)]
+    np.testing.assert_allclose(ours, _direct(model, variables, frames, items), atol=1e-6, rtol=0)
 
 
 @pytest.mark.slow

@@ -216,8 +216,7 @@ class Describer:
         cache, start = None, time.perf_counter()
         with tqdm(total=len(items) * length, initial=resumed * length, desc=desc, unit="img",
                   disable=jax.process_index() != 0, leave=False) as bar:
-            for batch, loaded in zip(plan, batches):
-                descriptors, cache = self._describe(batch, loaded, cache, length)
+            def collect(batch: Batch, descriptors: jax.Array) -> None:
                 if split:  # this process's rows of the batch that are items (`kept` is sorted)
                     local = multihost_utils.global_array_to_host_local_array(descriptors, self.mesh,
                                                                               batch_sharding(self.mesh).spec)
@@ -230,6 +229,15 @@ class Describer:
                 if progress is not None:
                     out.record(progress, resumed + batch.start + batch.count)
                 bar.update(batch.count * length)
+
+            running = None  # a batch dispatched and not yet gathered: the devices work while its results travel
+            for batch, loaded in zip(plan, batches):
+                descriptors, cache = self._describe(batch, loaded, cache, length)
+                if running is not None:
+                    collect(*running)
+                running = batch, descriptors
+            if running is not None:
+                collect(*running)
         seconds = time.perf_counter() - start
         described = len(remaining)
         self.stats = {"items": len(items), "resumed": resumed, "described": described, "frames": described * length,
