@@ -9,7 +9,8 @@ from numerics import FLOAT32_ATOL
 from unipr3d_jax import init_backbone, load_backbone, preset
 from unipr3d_jax.attention import dot_product_attention
 from unipr3d_jax.backbone import resolve_layers
-from unipr3d_jax.images import check_image_range
+from unipr3d_jax.data.decode import to_unit_float
+from unipr3d_jax.images import check_image_range, to_unit_interval
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,8 @@ def _images(batch, frames, height=28, width=42, seed=0):
 @pytest.mark.parametrize("images, message", [
     (np.zeros((2, 28, 28, 3), np.float32), "batch, frames, height, width, 3"),
     (np.zeros((1, 1, 28, 28, 4), np.float32), "batch, frames, height, width, 3"),
-    (np.zeros((1, 1, 28, 28, 3), np.float16), "float32"),
-    (np.zeros((1, 1, 28, 28, 3), np.uint8), "float32"),
+    (np.zeros((1, 1, 28, 28, 3), np.float16), "uint8 .0-255. or float32"),
+    (np.zeros((1, 1, 28, 28, 3), np.int32), "uint8 .0-255. or float32"),
     (np.zeros((1, 1, 30, 28, 3), np.float32), "multiples of the patch size 14"),
     (np.zeros((1, 1, 28, 0, 3), np.float32), "multiples of the patch size 14"),
 ])
@@ -33,6 +34,18 @@ def test_bad_images_raise_at_trace_time(backbone, images, message):
     model, variables = backbone
     with pytest.raises(ValueError, match=message):
         jax.eval_shape(model.apply, variables, images)
+
+
+def test_uint8_images_become_the_levels_the_host_divides_to_and_the_same_outputs(backbone):
+    levels = np.arange(256, dtype=np.uint8)
+    np.testing.assert_array_equal(np.asarray(jax.jit(to_unit_interval)(levels)), to_unit_float(levels))
+    model, variables = backbone
+    rgb = np.random.default_rng(3).integers(0, 256, (1, 2, 28, 42, 3), dtype=np.uint8)
+    apply = jax.jit(model.apply)
+    as_uint8, as_float = jax.tree.leaves(apply(variables, rgb)), jax.tree.leaves(apply(variables, to_unit_float(rgb)))
+    assert len(as_uint8) == len(as_float) > 0
+    for a, b in zip(as_uint8, as_float):  # two programs: a tolerance
+        np.testing.assert_allclose(a, b, atol=FLOAT32_ATOL, rtol=0)
 
 
 @pytest.mark.parametrize("values, message", [(255.0, r"\[0, 1\]"), (-0.5, r"\[0, 1\]"), (np.nan, "NaN")])

@@ -1,6 +1,9 @@
 """Grain pipelines: process shards, GSV-Cities place batches, MSLS training tuples, exact resumption."""
 
+import multiprocessing
+import os
 import threading
+import time
 
 import grain
 import numpy as np
@@ -8,7 +11,7 @@ import pytest
 
 from fakes.datasets import msls_rows, write_jpeg, write_msls_folder
 from unipr3d_jax.data import DatasetError
-from unipr3d_jax.data.decode import load_image
+from unipr3d_jax.data.decode import load_rgb
 from unipr3d_jax.data.msls import msls_training_set
 from unipr3d_jax.data.pipelines import (InputStalled, gsv_batches, mine_hard_negatives, msls_tuples, shard_for_process,
                                         to_iterator)
@@ -47,7 +50,7 @@ def test_gsv_batches(image_root, gsv):
     assert sorted(labels[:, 0].tolist()) == [10, 20, 30, 40] and (labels == labels[:, :1]).all()
     for batch in epoch:
         for row, place in enumerate(batch["labels"][:, 0]):
-            images = {p: load_image(image_root / p, SIZE) for p in gsv[int(place)]}
+            images = {p: load_rgb(image_root / p, SIZE) for p in gsv[int(place)]}
             drawn = [next(p for p, im in images.items() if np.array_equal(im, batch["images"][row, k, 0]))
                      for k in range(4)]
             assert len(set(drawn)) == 4  # without replacement, all from this place
@@ -79,6 +82,27 @@ def test_resumed_iterator_sees_the_same_batches(image_root, gsv, workers):
     for a, b in zip(_take(resumed, 4), expected):
         np.testing.assert_array_equal(a["images"], b["images"])
         np.testing.assert_array_equal(a["labels"], b["labels"])
+
+
+def _resident_bytes(pids: list[int]) -> int:
+    return sum(int(open(f"/proc/{pid}/statm").read().split()[1]) for pid in pids) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_consumer_that_stops_finds_no_more_than_the_read_ahead_in_memory_at_392x518(image_root, gsv, workers):
+    size, read_ahead = (392, 518), 2
+    dataset = gsv_batches(gsv, image_root, size, places_per_batch=4, seed=1, augment=False).repeat(60)
+    iterator = to_iterator(dataset, workers=workers, read_ahead=read_ahead)
+    first = next(iterator)["images"]
+    assert first.dtype == np.uint8 and first.shape == (4, 4, 1, *size, 3)  # 9.7 MB a batch; float32 would be 39
+    processes = [os.getpid()] + [child.pid for child in multiprocessing.active_children()]
+    assert len(processes) == 1 + workers
+    held = _resident_bytes(processes)
+    time.sleep(6)  # the consumer stops: the readers fill their read-ahead and wait (grain's own default: 500)
+    grown = _resident_bytes(processes) - held
+    bound = max(workers, 1) * (read_ahead + 1) * first.nbytes  # each reader: its read-ahead and one ready
+    assert grown < bound + 2 ** 25, f"{grown / 2 ** 20:.0f} MiB more while the consumer waited"
+    assert next(iterator)["images"].shape == first.shape
 
 
 _RELEASE = threading.Event()  # set by the test; in a worker process it stays unset and the read never returns
@@ -137,7 +161,7 @@ def test_msls_tuples(msls_train):
         assert len(set(t["negatives"].tolist())) == 8
         anchors = [places.queries[q][0]] + [places.database[j][0] for j in (*t["positives"], *t["negatives"])]
         for row, anchor in enumerate(anchors):  # the anchor (centre) frame stays first
-            np.testing.assert_array_equal(t["images"][row, 0], load_image(places.root / anchor, SIZE))
+            np.testing.assert_array_equal(t["images"][row, 0], load_rgb(places.root / anchor, SIZE))
     assert len({int(t["query"]) for t in tuples}) == 3
     def epoch_queries(epoch):
         return [int(t["query"]) for t in msls_tuples(msls_train, SIZE, 2, 8, queries_per_epoch=3, epoch=epoch, seed=1)]

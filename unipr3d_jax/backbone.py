@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from unipr3d_jax.attention import patch_positions
 from unipr3d_jax.config import BackboneConfig
 from unipr3d_jax.dinov2 import DinoV2
-from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch
+from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch, to_unit_interval
 from unipr3d_jax.layers import Block
 from unipr3d_jax.lora import LORA_COLLECTION, lora_is_active
 
@@ -170,7 +170,8 @@ class LayerPair(nn.Module):
 
 
 def normalize_images(images):
-    """Images in [0, 1] to DINOv2's input: ImageNet mean and std per channel."""
+    """Images (uint8, or float32 in [0, 1]) to DINOv2's input: ImageNet mean and std per channel."""
+    images = to_unit_interval(images)
     return (images - jnp.asarray(IMAGENET_MEAN, images.dtype)) / jnp.asarray(IMAGENET_STD, images.dtype)
 
 

@@ -84,7 +84,7 @@ def _describer(config):
     # A fitted projection file is applied as the descriptors come out: the stores hold compact descriptors.
     projection = load_projection(config.projection.file) if config.projection.file else None
     describer = Describer(model, variables, batch_size=config.batch_size, workers=config.workers,
-                          stall_timeout=config.stall_timeout, projection=projection)
+                          read_ahead=config.read_ahead, stall_timeout=config.stall_timeout, projection=projection)
     return describer, _resume_settings(config, variables)
 
 
@@ -164,7 +164,7 @@ def check_config(config) -> None:
     problems = []
     if not config.ks or any(not isinstance(k, int) or k < 1 for k in config.ks):
         problems.append(f"config.ks: must be positive integers, got {tuple(config.ks)}")
-    for key in ("top_k", "batch_size", "sequence_length"):
+    for key in ("top_k", "batch_size", "sequence_length", "read_ahead"):
         if not isinstance(config[key], int) or config[key] < 1:
             problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
     if isinstance(config.stall_timeout, bool) or not isinstance(config.stall_timeout, (int, float)) or not (

@@ -1,11 +1,24 @@
-"""Checks for the images the backbone accepts: float32 (B, S, H, W, 3) in [0, 1]."""
+"""The images the backbone accepts, (B, S, H, W, 3) RGB: uint8 0-255 (what the input pipelines give: a quarter of
+the bytes on the host and on the way to the devices) or float32 in [0, 1]; and their checks."""
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+IMAGE_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))
+# level / 255 for each 8-bit level, divided on the host: XLA turns a division by a constant into a multiplication by
+# its reciprocal, which rounds 126 of the 256 levels to another float32.
+UNIT_LEVELS = np.arange(256, dtype=np.float32) / np.float32(255)
+
+
+def to_unit_interval(images):
+    """uint8 images as float32 in [0, 1], the very values `data.decode.to_unit_float` gives; float32 as they are."""
+    return jnp.asarray(UNIT_LEVELS)[images] if images.dtype == jnp.uint8 else images
 
 
 def check_image_batch(images, patch_size: int, name: str = "images") -> None:
@@ -13,8 +26,8 @@ def check_image_batch(images, patch_size: int, name: str = "images") -> None:
     shape, dtype = tuple(images.shape), np.dtype(images.dtype)
     if len(shape) != 5 or shape[-1] != 3:
         raise ValueError(f"{name} must be (batch, frames, height, width, 3) RGB, got shape {shape}")
-    if dtype != np.float32:
-        raise ValueError(f"{name} must be float32 in [0, 1], got dtype {dtype}")
+    if dtype not in IMAGE_DTYPES:
+        raise ValueError(f"{name} must be uint8 (0-255) or float32 in [0, 1], got dtype {dtype}")
     height, width = shape[2:4]
     if height < patch_size or width < patch_size or height % patch_size or width % patch_size:
         raise ValueError(f"{name} height and width must be positive multiples of the patch size {patch_size}, "

@@ -29,7 +29,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from unipr3d_jax.backbone import encode_frames
-from unipr3d_jax.data.pipelines import to_iterator
+from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD, to_iterator
 from unipr3d_jax.pass_progress import PassProgress, agreed_start
 from unipr3d_jax.retrieval import DescriptorStore
 from unipr3d_jax.retrieval.projection import Projection
@@ -37,7 +37,7 @@ from unipr3d_jax.retrieval.sharded import DatabaseShard, owned_items, shard_stor
 from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, process_rows, put_on_mesh,
                                   replicated, traced_on)
 
-# keys -> float32 (len(keys), H, W, 3) in [0, 1], e.g. unipr3d_jax.data.pipelines.LoadFrames(root, size_hw)
+# keys -> (len(keys), H, W, 3) uint8, or float32 in [0, 1], e.g. unipr3d_jax.data.pipelines.LoadFrames(root, size_hw)
 FrameLoader = Callable[[Sequence[str]], np.ndarray]
 
 
@@ -166,18 +166,21 @@ class Describer:
 
     `batch_size` items run at a time, rounded up to a multiple of the data axis. The variables are laid out on the
     mesh (replicated, or split over its model axis). With `projection` (`retrieval.projection`), the descriptors
-    come out projected. A batch that takes longer than `stall_timeout` seconds (> 0) to read raises InputStalled
-    naming `stall_setting`. `stats` describes the last pass.
+    come out projected. Batches are read `read_ahead` ahead (by `workers` processes, or threads when 0); one that
+    takes longer than `stall_timeout` seconds (> 0) to read raises InputStalled naming `stall_setting`. `stats`
+    describes the last pass.
     """
 
-    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0, stall_timeout: float = 0,
-                 projection: Projection | None = None, stall_setting: str = "config.stall_timeout"):
+    def __init__(self, model, variables, mesh=None, batch_size: int = 8, workers: int = 0,
+                 read_ahead: int = DEFAULT_READ_AHEAD, stall_timeout: float = 0, projection: Projection | None = None,
+                 stall_setting: str = "config.stall_timeout"):
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         if projection is not None and projection.input_dim != model.config.descriptor_dim:
             raise ValueError(f"the projection takes {projection.input_dim}-dimensional descriptors; the model makes "
                              f"{model.config.descriptor_dim}")
-        self.model, self.workers, self.stall_timeout, self.projection = model, workers, stall_timeout, projection
+        self.model, self.workers, self.read_ahead, self.projection = model, workers, read_ahead, projection
+        self.stall_timeout = stall_timeout
         self.stall_setting = stall_setting
         self.mesh = make_mesh() if mesh is None else mesh
         data = data_axis_size(self.mesh)
@@ -209,7 +212,8 @@ class Describer:
         plan = [] if not remaining else plan_frame_cache(remaining, self.batch_size) if reuse_frames else (
             plan_batches(len(remaining), self.batch_size))
         batches = to_iterator(loaded_batches(plan, remaining, load, self.batch_size, rows), workers=self.workers,
-                              stall_timeout=self.stall_timeout, setting=self.stall_setting) if plan else iter(())
+                              read_ahead=self.read_ahead, stall_timeout=self.stall_timeout,
+                              setting=self.stall_setting) if plan else iter(())
         kept = (owned_items(len(items), self.batch_size, rows if self._owns(rows) else slice(0, 0)) if split else
                 None)
         out = _Output(store_path, len(items), self.descriptor_dim, store_dtype, resumed, kept, progress)

@@ -20,17 +20,28 @@ import jax
 import numpy as np
 
 from unipr3d_jax.data.augment import rand_augment
-from unipr3d_jax.data.decode import load_rgb, to_unit_float
+from unipr3d_jax.data.decode import load_rgb
 from unipr3d_jax.data.image_records import RecordImages
 from unipr3d_jax.data.msls import SequenceTrainingSet
 from unipr3d_jax.data.records import DatasetError
 
 
+# grain reads 500 elements ahead by default, an element being a whole batch here: tens of GB at 392x518.
+DEFAULT_READ_AHEAD = 4
+
+
+def read_options(read_ahead: int) -> grain.ReadOptions:
+    """At most `read_ahead` elements read ahead of the consumer, by as many threads."""
+    if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 1:
+        raise ValueError(f"read_ahead must be a whole number of elements >= 1, got {read_ahead!r}")
+    return grain.ReadOptions(num_threads=read_ahead, prefetch_buffer_size=read_ahead)
+
+
 @dataclasses.dataclass(frozen=True)
 class LoadFrames:
-    """One item (a tuple of image paths relative to `root`: a folder, or a TFDS build's records) to float32
-    (S, H, W, 3) in [0, 1]; with `augment`, RandAugment (3 operations) is drawn independently for every frame from
-    `rng`, after resizing as the reference does."""
+    """One item (a tuple of image paths relative to `root`: a folder, or a TFDS build's records) to uint8
+    (S, H, W, 3) (the model divides by 255 on the devices); with `augment`, RandAugment (3 operations) is drawn
+    independently for every frame from `rng`, after resizing as the reference does."""
 
     root: Path | RecordImages
     size_hw: tuple[int, int]
@@ -43,7 +54,7 @@ class LoadFrames:
             frames = [load_rgb(self.root / p, self.size_hw) for p in paths]
         if self.augment:
             frames = [rand_augment(f, rng) for f in frames]
-        return np.stack([to_unit_float(f) for f in frames])
+        return np.stack(frames)
 
 
 BAD_IMAGE_POLICIES = ("raise", "skip")
@@ -89,13 +100,14 @@ def shard_for_process(dataset: grain.MapDataset, index: int | None = None, count
 
 
 def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], places_per_batch: int,
-                images_per_place: int = 4, seed: int = 0, augment: bool = True, on_bad_image: str = "raise"):
+                images_per_place: int = 4, seed: int = 0, augment: bool = True, on_bad_image: str = "raise",
+                read_ahead: int = DEFAULT_READ_AHEAD):
     """One epoch of {"images": (P, K, 1, H, W, 3), "labels": (P, K)} from `root` (a folder or `RecordImages`):
     places shuffled, K images drawn per place without replacement (the reference's sampling), RandAugment per
     image, incomplete last batch dropped.
 
     A place with an unreadable image raises, or with on_bad_image="skip" is left out (logged and counted); the
-    result is then an IterDataset, since batches no longer map to fixed positions."""
+    result is then an IterDataset, since batches no longer map to fixed positions, read `read_ahead` batches ahead."""
     short = [p for p, paths in places.items() if len(paths) < images_per_place]
     if short:
         raise ValueError(f"{len(short)} place(s) have fewer than {images_per_place} images, e.g. {short[:5]}")
@@ -110,13 +122,15 @@ def gsv_batches(places: dict[int, list[str]], root, size_hw: tuple[int, int], pl
     dataset = grain.MapDataset.source(ids).shuffle(seed=seed).random_map(skipping_bad_images(draw, on_bad_image),
                                                                          seed=seed + 1)
     if on_bad_image == "skip":
-        dataset = dataset.to_iter_dataset().filter(lambda sample: sample is not None)
+        dataset = dataset.to_iter_dataset(read_options(read_ahead * places_per_batch)).filter(
+            lambda sample: sample is not None)
     return dataset.batch(places_per_batch, drop_remainder=True)
 
 
 def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positives: int = 2,
                 num_negatives: int = 8, queries_per_epoch: int | None = None, epoch: int = 0, seed: int = 0,
-                mined_negatives: np.ndarray | None = None, augment: bool = True, on_bad_image: str = "raise"):
+                mined_negatives: np.ndarray | None = None, augment: bool = True, on_bad_image: str = "raise",
+                read_ahead: int = DEFAULT_READ_AHEAD):
     """Training tuples {"images": (1 + nPos + nNeg, L, H, W, 3), "query", "positives", "negatives"} as the
     released multi-frame configuration draws them: positives from the query's positive sequences (with
     replacement only if there are too few), negatives uniformly from the database sequences outside its
@@ -125,7 +139,8 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     random subset of `queries_per_epoch` queries (all if None), determined by (seed, epoch).
 
     `mined_negatives` (queries, nNeg), e.g. from `mine_hard_negatives`, replaces the random negatives.
-    on_bad_image="skip" leaves out tuples with an unreadable image (logged and counted; an IterDataset results)."""
+    on_bad_image="skip" leaves out tuples with an unreadable image (logged and counted; an IterDataset results,
+    read `read_ahead` tuples ahead)."""
     places, database = train.places, np.arange(len(train.places.database))
     allowed = [np.setdiff1d(database, non_negative) for non_negative in train.non_negatives]
     starved = [i for i, a in enumerate(allowed) if len(a) < num_negatives]
@@ -152,7 +167,9 @@ def msls_tuples(train: SequenceTrainingSet, size_hw: tuple[int, int], num_positi
     if queries_per_epoch is not None:
         queries = queries[:queries_per_epoch]
     tuples = queries.random_map(skipping_bad_images(draw, on_bad_image), seed=seed + 7919 * epoch + 1)
-    return tuples.to_iter_dataset().filter(lambda t: t is not None) if on_bad_image == "skip" else tuples
+    if on_bad_image == "skip":
+        return tuples.to_iter_dataset(read_options(read_ahead)).filter(lambda t: t is not None)
+    return tuples
 
 
 def mine_hard_negatives(train: SequenceTrainingSet, query_descriptors: np.ndarray, candidates: np.ndarray,
@@ -176,16 +193,18 @@ class InputStalled(RuntimeError):
     """No batch came from the input pipeline for longer than its stall timeout."""
 
 
-def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0, prefetch: int = 2,
-                stall_timeout: float = 0, setting: str = "config.stall_timeout"):
-    """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0. With
+def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0,
+                read_ahead: int = DEFAULT_READ_AHEAD, stall_timeout: float = 0, setting: str = "config.stall_timeout"):
+    """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0. A map
+    dataset's elements are read at most `read_ahead` ahead of the consumer, by as many threads (in each worker
+    process, which holds one more ready); an iter dataset keeps the read-ahead it was made with. With
     `stall_timeout` > 0 seconds, waiting longer than that for one batch raises `InputStalled` naming `setting` and
     the workers' state, instead of waiting for ever."""
-    iterable = dataset.to_iter_dataset() if isinstance(dataset, grain.MapDataset) else dataset
+    if isinstance(dataset, grain.MapDataset):
+        dataset = dataset.to_iter_dataset(read_options(read_ahead))
     if workers > 0:
-        iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
-                                                                     per_worker_buffer_size=prefetch))
-    iterator = iter(iterable)
+        dataset = dataset.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=1))
+    iterator = iter(dataset)
     return _Watched(iterator, stall_timeout, workers, setting) if stall_timeout > 0 else iterator
 
 

@@ -28,7 +28,7 @@ def batch_shapes(config, global_batch: int) -> dict[str, jax.ShapeDtypeStruct]:
         group, frames = 1 + config.num_positives + config.num_negatives, config.sequence_length
     else:
         group, frames = config.images_per_place, 1
-    shapes = {"images": jax.ShapeDtypeStruct((global_batch, group, frames, height, width, 3), np.float32)}
+    shapes = {"images": jax.ShapeDtypeStruct((global_batch, group, frames, height, width, 3), np.uint8)}
     if config.kind == "gsv_cities":  # int64 labels become JAX's int32
         shapes["labels"] = jax.ShapeDtypeStruct((global_batch, group), np.int32)
     return shapes
@@ -81,14 +81,15 @@ class TrainingData:
         if c.kind == "msls":
             tuples = msls_tuples(self.train_set, self.size_hw, c.num_positives, c.num_negatives,
                                  c.queries_per_epoch or None, epoch, self.seed, mined_negatives, c.augment,
-                                 c.on_bad_image)
+                                 c.on_bad_image, read_ahead=c.read_ahead * self.local_batch)
             batches = self._batched(tuples.map(lambda t: {"images": t["images"]}))
         else:
             # gsv_batches batches itself; each process takes every process_count-th batch of local size.
             batches = gsv_batches(self.places, self.images, self.size_hw, self.local_batch, c.images_per_place,
-                                  self.seed + epoch, c.augment, c.on_bad_image)
+                                  self.seed + epoch, c.augment, c.on_bad_image, c.read_ahead)
             batches = self._shard(batches)
-        return to_iterator(batches, workers=c.workers, stall_timeout=c.stall_timeout, setting="config.data.stall_timeout")
+        return to_iterator(batches, workers=c.workers, read_ahead=c.read_ahead, stall_timeout=c.stall_timeout,
+                           setting="config.data.stall_timeout")
 
     def _batched(self, items):
         batches = items.batch(self.local_batch, drop_remainder=True)

@@ -37,6 +37,7 @@ def base_config() -> ConfigDict:
         kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
         negative_radius=25.0, num_positives=2, num_negatives=8, queries_per_epoch=4000, images_per_place=4,
         augment=True, workers=0, on_bad_image="raise",
+        read_ahead=4,  # batches read ahead of the step (in each worker process, with workers): the host's memory bound
         stall_timeout=600,  # seconds without a batch before the run stops naming the workers' state (0: wait)
         # "tfds": the images and tables from a TFDS build (python -m unipr3d_jax.data.build_tfds) in tfds_dir, its
         # <data-dir>/<dataset>/<version> folder, instead of the folder data.root
@@ -146,6 +147,8 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
             _fail(f"stages[{i}]", f"needs name, epochs > 0 and a non-empty trainable list, got {dict(stage)}")
     if isinstance(d.stall_timeout, bool) or not isinstance(d.stall_timeout, (int, float)) or not d.stall_timeout >= 0:
         _fail("data.stall_timeout", f"must be seconds >= 0 (0: wait for ever), got {d.stall_timeout!r}")
+    if isinstance(d.read_ahead, bool) or not isinstance(d.read_ahead, int) or d.read_ahead < 1:
+        _fail("data.read_ahead", f"must be a whole number of batches >= 1, got {d.read_ahead!r}")
     if d.source not in SOURCES:
         _fail("data.source", f"must be one of {SOURCES}, got {d.source!r}")
     if config.mining.cached and d.kind != "msls":
