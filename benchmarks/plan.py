@@ -1,6 +1,7 @@
 """The recipes against the machines they are meant for, by `python -m unipr3d_jax.plan` (compile-only, on this
 CPU): the seq5 and GSV train steps and eval's forward pass on TPU v5e and v5p slices, 8 x H100, one A100 80 GB and
-one RTX 4090, each with XLA's attention (today's default there) and with the platform's fused kernel.
+one RTX 4090, each with XLA's attention and with the platform's fused kernel (what an unset attention_implementation
+is there, where the kernel takes the inputs: float32 steps fall back to XLA's).
 
     python benchmarks/plan.py                      # every case (hours on 2 cores; --missing resumes)
     python benchmarks/plan.py --only eval --only rtx4090   # the cases whose name holds every word given
@@ -25,27 +26,26 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")  # the machine's description: this
 from common import RESULTS, report  # noqa: E402
 
 GIB = 2 ** 30
-CUDNN = "--config.model.backbone.attention_implementation=cudnn"
-SPLASH = "--config.model.backbone.attention_implementation=splash"
-EVAL_CUDNN, EVAL_SPLASH = "--config.attention_implementation=cudnn", "--config.attention_implementation=splash"
+XLA, CUDNN, SPLASH = (f"--config.model.backbone.attention_implementation={k}" for k in ("xla", "cudnn", "splash"))
+EVAL_XLA, EVAL_CUDNN, EVAL_SPLASH = (f"--config.attention_implementation={k}" for k in ("xla", "cudnn", "splash"))
 
 # (config, target, batch (None: the config's), settings, search the largest batch); the train recipes' batches
 # are rounded to the data axis where it has more devices than the recipe's batch divides. A train step takes
 # minutes to compile, so the search runs where a fit is in reach (memory scales with the batch: seq5 at batch 3
 # needs some 30 times an A100).
 CASES = [
-    ("eval", "rtx4090:1", None, (), True), ("eval", "rtx4090:1", None, (EVAL_CUDNN,), True),
-    ("eval", "h100:1", None, (), False), ("eval", "h100:1", None, (EVAL_CUDNN,), False),
-    ("seq5", "a100-80:1", None, (), False), ("seq5:bf16", "a100-80:1", None, (CUDNN,), False),
-    ("single_gsv", "a100-80:1", None, (), False), ("single_gsv:bf16", "a100-80:1", None, (CUDNN,), True),
-    ("eval", "v5e:2x4", None, (), False), ("eval", "v5e:2x4", None, (EVAL_SPLASH,), False),
-    ("seq5", "v5e:2x4", 8, (), False), ("seq5:bf16", "v5e:2x4", 8, (SPLASH,), False),
-    ("single_gsv", "v5e:2x4", 16, (), False), ("single_gsv:bf16", "v5e:2x4", 16, (SPLASH,), False),
-    ("seq5", "h100:8", 8, (), False), ("seq5:bf16", "h100:8", 8, (CUDNN,), False),
-    ("single_gsv", "h100:8", 16, (), False), ("single_gsv:bf16", "h100:8", 16, (CUDNN,), False),
-    ("eval", "v5p:2x2x1", None, (), False), ("eval", "v5p:2x2x1", None, (EVAL_SPLASH,), False),
-    ("seq5", "v5p:2x2x1", 4, (), False), ("seq5:bf16", "v5p:2x2x1", 4, (SPLASH,), False),
-    ("single_gsv", "v5p:2x2x1", 16, (), False), ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH,), False),
+    ("eval", "rtx4090:1", None, (EVAL_XLA,), True), ("eval", "rtx4090:1", None, (EVAL_CUDNN,), True),
+    ("eval", "h100:1", None, (EVAL_XLA,), False), ("eval", "h100:1", None, (EVAL_CUDNN,), False),
+    ("seq5", "a100-80:1", None, (XLA,), False), ("seq5:bf16", "a100-80:1", None, (CUDNN,), False),
+    ("single_gsv", "a100-80:1", None, (XLA,), False), ("single_gsv:bf16", "a100-80:1", None, (CUDNN,), True),
+    ("eval", "v5e:2x4", None, (EVAL_XLA,), False), ("eval", "v5e:2x4", None, (EVAL_SPLASH,), False),
+    ("seq5", "v5e:2x4", 8, (XLA,), False), ("seq5:bf16", "v5e:2x4", 8, (SPLASH,), False),
+    ("single_gsv", "v5e:2x4", 16, (XLA,), False), ("single_gsv:bf16", "v5e:2x4", 16, (SPLASH,), False),
+    ("seq5", "h100:8", 8, (XLA,), False), ("seq5:bf16", "h100:8", 8, (CUDNN,), False),
+    ("single_gsv", "h100:8", 16, (XLA,), False), ("single_gsv:bf16", "h100:8", 16, (CUDNN,), False),
+    ("eval", "v5p:2x2x1", None, (EVAL_XLA,), False), ("eval", "v5p:2x2x1", None, (EVAL_SPLASH,), False),
+    ("seq5", "v5p:2x2x1", 4, (XLA,), False), ("seq5:bf16", "v5p:2x2x1", 4, (SPLASH,), False),
+    ("single_gsv", "v5p:2x2x1", 16, (XLA,), False), ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH,), False),
 ]
 
 

@@ -52,7 +52,7 @@ def _over_the_chip(message: str) -> str:
 def _plan_cells(r: dict) -> list[str]:
     if "error" in r:
         return ["-"] * 10 + [f"does not compile: {r['error']}"]
-    kernel = r["attention"] if r["attention"] != "default" else "XLA (default)"
+    kernel = {"xla": "XLA", "default": "the platform's"}.get(r["attention"], r["attention"])
     if r["fused_calls"]:
         kernel += " (in the program)"
     memory = f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else _over_the_chip(r["compiler_message"])

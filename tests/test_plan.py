@@ -88,12 +88,14 @@ def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_p
 @needs_tpu
 def test_eval_forward_on_tpu_grows_with_the_batch_and_too_big_is_a_verdict(tmp_path):
     target = resolve("v5e:1x1")
-    small, large = (compile_for(target, build(_tiny_eval(tmp_path), target.devices, batch)) for batch in (1, 2))
+    small, large = (compile_for(target, build(_tiny_eval(tmp_path, attention_implementation="xla"), target.devices,
+                                              batch)) for batch in (1, 2))
     assert small.fits and large.fits and small.compute_dtype == "bfloat16"  # eval's default off CPU
-    assert small.fused_calls == () and small.attention == "default"  # XLA's attention on TPU today
+    assert small.fused_calls == () and small.attention == "xla"
     assert large.temp_bytes > 1.5 * small.temp_bytes
     # 392x518 frames: XLA's attention holds a (5,205 x 5,205) score matrix per head and sequence
-    huge = compile_for(target, build(_tiny_eval(tmp_path, image_size=(392, 518)), target.devices, 256))
+    huge = compile_for(target, build(_tiny_eval(tmp_path, image_size=(392, 518), attention_implementation="xla"),
+                                     target.devices, 256))
     assert not huge.fits and "RESOURCE_EXHAUSTED" in huge.message and huge.total_bytes is None
 
 
@@ -103,9 +105,10 @@ def test_tiny_train_step_and_eval_forward_on_two_h100s_with_cudnn(tmp_path):
     target = resolve("h100:2")
     assert target.count == 2 and target.platform == "gpu"
     assert target.usable_bytes == int(0.75 * target.memory_bytes)  # JAX's default memory fraction
-    program = build(_recipe("configs/single_gsv.py:tiny"), target.devices, 2)
+    program = build(_recipe("configs/single_gsv.py:tiny", **{"model.backbone.attention_implementation": "xla"}),
+                    target.devices, 2)
     train = compile_for(target, program)
-    assert train.fits and train.program == "train_step" and train.attention == "default" and train.fused_calls == ()
+    assert train.fits and train.program == "train_step" and train.attention == "xla" and train.fused_calls == ()
     state, batch = program.args  # replicated state, half the batch on each device
     state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
     assert train.argument_bytes == state_bytes + sum(x.size * x.dtype.itemsize for x in batch.values()) // 2
@@ -118,6 +121,27 @@ def test_tiny_train_step_and_eval_forward_on_two_h100s_with_cudnn(tmp_path):
     float32 = _tiny_eval(tmp_path, attention_implementation="cudnn", compute_dtype="float32")
     with pytest.raises(compiled_module.ProgramDoesNotCompile, match="bfloat16 or float16"):
         compile_for(target, build(float32, target.devices, 2))
+
+
+@pytest.mark.slow
+@needs_tpu
+@needs_gpu
+def test_unset_attention_is_the_platforms_fused_kernel_and_xla_with_a_warning_where_it_refuses(tmp_path, monkeypatch,
+                                                                                            caplog):
+    monkeypatch.setattr(attention, "_warned", set())
+    tpu, gpu = resolve("v5e:1x1"), resolve("h100:1")
+    with jax.default_matmul_precision(None):
+        splash = compile_for(tpu, build(_tiny_eval(tmp_path), tpu.devices, 1))
+    cudnn = compile_for(gpu, build(_tiny_eval(tmp_path), gpu.devices, 1))
+    assert splash.attention == cudnn.attention == "default" and not caplog.records
+    assert splash.fused_calls == ("splash_mha_fwd_segmented_no_residuals",)  # the forward kernel alone
+    assert any("fmha" in call for call in cudnn.fused_calls)
+    refused = (compile_for(tpu, build(_tiny_eval(tmp_path), tpu.devices, 1)),  # bfloat16 under 'highest'
+               compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny"), gpu.devices, 1)))  # a float32 step
+    assert [verdict.fused_calls for verdict in refused] == [(), ()]
+    assert sorted(record.getMessage().split(",")[0] for record in caplog.records) == [
+        "attention on gpu: XLA's attention instead of cudnn", "attention on tpu: XLA's attention instead of splash"]
+    assert "not float32 (compute_dtype='bfloat16' chooses it" in caplog.text and "'highest'" in caplog.text
 
 
 def test_find_batch_follows_the_memory_line_and_bisects_without_one(monkeypatch):
@@ -207,7 +231,9 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     row = next(line for line in run.stdout.splitlines() if line.startswith("eval eval_forward"))
-    assert row.startswith("eval eval_forward | v5e:1x1 | 3 | bfloat16 | default |") and "| yes |" in row
+    assert row.startswith("eval eval_forward | v5e:1x1 | 3 | bfloat16 | default "
+                          "[splash_mha_fwd_segmented_no_residuals] |")  # unset: splash on TPU
+    assert "| yes |" in row
     result = json.loads(out.read_text())
     verdict, = result["verdicts"]
     assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6

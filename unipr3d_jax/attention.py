@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import math
 
 import jax
@@ -10,6 +11,8 @@ import jax.numpy as jnp
 from jax.sharding import PartitionSpec
 
 from unipr3d_jax.sharding import DATA
+
+_log = logging.getLogger(__name__)
 
 
 def dot_product_attention(q, k, v, mask=None, implementation: str | None = None):
@@ -26,7 +29,7 @@ def dot_product_attention(q, k, v, mask=None, implementation: str | None = None)
         raise ValueError(f"attention expects q, k, v as (batch, tokens, heads, head_dim) with matching batch, heads "
                          f"and head_dim; got q {q.shape}, k {k.shape}, v {v.shape}")
     platform = program_platform()
-    implementation = implementation or default_implementation(platform)
+    implementation = implementation or default_implementation(platform, q, k, mask)
     if implementation in FUSED_KERNEL_PLATFORM and FUSED_KERNEL_PLATFORM[implementation] != platform:
         raise ValueError(f"attention_implementation={implementation!r} is a {FUSED_KERNEL_PLATFORM[implementation]} "
                          f"kernel; this program is built for {platform}: choose 'xla', 'blockwise' or leave it unset")
@@ -42,10 +45,48 @@ def dot_product_attention(q, k, v, mask=None, implementation: str | None = None)
 FUSED_KERNEL_PLATFORM = {"splash": "tpu", "cudnn": "gpu"}
 
 
-def default_implementation(platform: str) -> str:
-    """Blockwise on CPU, where it is about 3x faster than XLA's attention at VGGT-1B's sizes and never holds a
-    (tokens, tokens) score matrix; XLA's attention elsewhere (what `jax.nn.dot_product_attention` picks itself)."""
-    return "blockwise" if platform == "cpu" else "xla"
+def default_implementation(platform: str, q, k, mask=None) -> str:
+    """What an unset implementation is on `platform`: blockwise on CPU (about 3x faster than XLA's attention at
+    VGGT-1B's sizes, and no (tokens, tokens) score matrix), the fused kernel on GPU (cuDNN) and TPU (splash), and XLA's
+    attention where that kernel refuses these inputs, with a warning, once per reason, saying why."""
+    if platform == "cpu":
+        return "blockwise"
+    kernel = {"gpu": "cudnn", "tpu": "splash"}.get(platform)
+    if kernel is None:
+        return "xla"
+    refusal = fused_refusal(kernel, q, k, mask)
+    if refusal is None:
+        return kernel
+    _warn_once(f"attention on {platform}: XLA's attention instead of {kernel}, which {refusal}")
+    return "xla"
+
+
+def fused_refusal(kernel: str, q, k, mask=None) -> str | None:
+    """Why `kernel` ("cudnn" or "splash") cannot take these inputs, or None when it can."""
+    if kernel == "cudnn":
+        if q.dtype not in CUDNN_DTYPES:
+            return (f"takes bfloat16 or float16, not {q.dtype} (compute_dtype='bfloat16' chooses it: the recipes' "
+                    ":bf16 variant, eval's config.compute_dtype)")
+        if q.shape[-1] % 8 or q.shape[-1] > CUDNN_MAX_HEAD_DIM:
+            return f"takes head sizes that are multiples of 8 up to {CUDNN_MAX_HEAD_DIM}, not {q.shape[-1]}"
+        return None
+    if q.dtype == jnp.bfloat16 and str(jax.config.jax_default_matmul_precision) in ("highest", "float32"):
+        return (f"cannot run bfloat16 under jax_default_matmul_precision="
+                f"{jax.config.jax_default_matmul_precision!r} (Mosaic refuses float32 passes over bfloat16)")
+    if k.shape[1] != q.shape[1]:
+        return f"is self-attention only ({q.shape[1]} queries, {k.shape[1]} keys)"
+    if mask is not None and _four_dimensional(mask).shape[1:3] != (1, 1):
+        return f"takes key masks (batch, 1, 1, keys) only, not a mask of shape {mask.shape}"
+    return None
+
+
+_warned: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _warned:
+        _warned.add(message)
+        _log.warning(message)
 
 
 def program_platform() -> str:
@@ -74,6 +115,7 @@ def per_data_shard(kernel, q, k, v, mask):
 
 
 CUDNN_DTYPES = (jnp.bfloat16, jnp.float16)
+CUDNN_MAX_HEAD_DIM = 128  # cuDNN flash attention on every GPU (256 from Hopper on); VGGT and DINOv2 use 64
 
 
 def cudnn_attention(q, k, v, mask=None):
@@ -81,10 +123,9 @@ def cudnn_attention(q, k, v, mask=None):
     of `dot_product_attention`. cuDNN refuses odd token counts in training and float32 inputs: tokens are padded to
     an even count (padding keys masked, padding queries dropped), and float32 is an error naming the settings that
     choose another dtype or implementation (no silent change of either)."""
-    if q.dtype not in CUDNN_DTYPES:
-        raise ValueError(f"attention_implementation='cudnn' takes bfloat16 or float16 inputs, got {q.dtype}: set "
-                         "compute_dtype='bfloat16' (the recipes' :bf16 variant, eval's config.compute_dtype) or "
-                         "attention_implementation='xla'")
+    refusal = fused_refusal("cudnn", q, k, mask)
+    if refusal:
+        raise ValueError(f"attention_implementation='cudnn' {refusal}; or choose attention_implementation='xla'")
     tokens, keys = q.shape[1], k.shape[1]
     padded_q, padded_k = tokens + tokens % 2, keys + keys % 2
     pad = lambda x, to: jnp.pad(x, ((0, 0), (0, to - x.shape[1]), (0, 0), (0, 0)))
@@ -200,22 +241,15 @@ def splash_attention(q, k, v, mask=None, interpret: bool = False):
     from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as masks
 
     batch, tokens, heads, dim = q.shape
-    if q.dtype == jnp.bfloat16 and str(jax.config.jax_default_matmul_precision) in ("highest", "float32"):
-        # The kernels' matmuls (the backward's too, traced later) take the precision in force: Mosaic refuses
-        # float32 passes over bfloat16 inputs ("Bad lhs type").
-        raise ValueError("splash attention over bfloat16 cannot run under jax_default_matmul_precision="
-                         f"{jax.config.jax_default_matmul_precision!r}: unset it, or choose "
-                         "attention_implementation='xla'")
-    if k.shape[1] != tokens:
-        raise ValueError(f"splash attention here is self-attention: {tokens} queries but {k.shape[1]} keys")
+    # The kernels' matmuls (the backward's too, traced later) take the precision in force: Mosaic refuses float32
+    # passes over bfloat16 inputs ("Bad lhs type"), hence the refusal under 'highest'.
+    refusal = fused_refusal("splash", q, k, mask)
+    if refusal:
+        raise ValueError(f"splash attention {refusal}: choose attention_implementation='xla' (or 'blockwise')")
     padded = -(-tokens // SPLASH_TILE) * SPLASH_TILE
     keys = jnp.ones((batch, tokens), jnp.bool_)
     if mask is not None:
-        mask = _four_dimensional(mask)
-        if mask.shape[1:3] != (1, 1):
-            raise ValueError(f"splash attention takes key masks (batch, 1, 1, keys) only, got a mask of shape "
-                             f"{mask.shape}; use attention_implementation='blockwise' or 'xla'")
-        keys = jnp.broadcast_to(mask[:, 0, 0], (batch, tokens))
+        keys = jnp.broadcast_to(_four_dimensional(mask)[:, 0, 0], (batch, tokens))
     keys = jnp.pad(keys, ((0, 0), (0, padded - tokens)))
     segments = kernels.SegmentIds(q=jnp.zeros((batch, padded), jnp.int32), kv=(~keys).astype(jnp.int32))
     kernel = kernels.make_splash_mha(masks.MultiHeadMask([masks.FullMask((padded, padded))] * heads),

@@ -3,6 +3,7 @@ the bytes on the host and on the way to the devices) or float32 in [0, 1]; and t
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -11,14 +12,18 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 IMAGE_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))
-# level / 255 for each 8-bit level, divided on the host: XLA turns a division by a constant into a multiplication by
-# its reciprocal, which rounds 126 of the 256 levels to another float32.
-UNIT_LEVELS = np.arange(256, dtype=np.float32) / np.float32(255)
 
 
 def to_unit_interval(images):
-    """uint8 images as float32 in [0, 1], the very values `data.decode.to_unit_float` gives; float32 as they are."""
-    return jnp.asarray(UNIT_LEVELS)[images] if images.dtype == jnp.uint8 else images
+    """uint8 images as float32 in [0, 1], the very values `data.decode.to_unit_float` divides to on the host;
+    float32 as they are."""
+    if images.dtype != jnp.uint8:
+        return images
+    # XLA turns a division by a constant, or by any broadcast value, into a multiplication by its reciprocal, which
+    # rounds 126 of the 256 levels to another float32: the divisor is a whole array it cannot see through. (A
+    # 256-entry table gathered by level is exact too, but is a gather on TPU, where libtpu cannot estimate it.)
+    levels = jnp.full(images.shape, 255, jnp.float32)
+    return images.astype(jnp.float32) / jax.lax.optimization_barrier(levels)
 
 
 def check_image_batch(images, patch_size: int, name: str = "images") -> None:
