@@ -9,6 +9,7 @@ from ml_collections import config_dict
 
 from unipr3d_jax.retrieval.approximate import IndexSettings
 from unipr3d_jax.retrieval.projection import ProjectionSettings
+from unipr3d_jax.compile_cache import default_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 
 
@@ -30,6 +31,8 @@ def get_config(datasets: str = "msls_val"):
     # the same command again and a killed evaluation continues where it stopped (other settings are refused,
     # naming them). False describes everything again.
     config.resume = True
+    # Compiled programs are kept here (in a folder per processor) for the next run; "" compiles every time.
+    config.compile_cache = default_folder()
     config.descriptors = ""  # an .npz with `database` and `queries`: score them without a model or images
     config.image_size = (392, 518)
     config.batch_size = 8

@@ -18,6 +18,7 @@ from jax._src.array import ArrayImpl
 
 from jax_processes import jax_process_env
 from unipr3d_jax import load_backbone, load_unipr3d
+from unipr3d_jax.compile_cache import processor_key
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
 from unipr3d_jax.training.checkpoints import TrainCheckpoints
@@ -78,7 +79,9 @@ def _largest_lora_b(state) -> float:
 
 @pytest.mark.slow
 def test_resume_after_sigkill_is_exact(world, tmp_path):
-    straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cache = tmp_path / "compiled"
+    straight = subprocess.Popen(_command(world, tmp_path / "straight", 8) + [f"--config.compile_cache={cache}"],
+                                env=RUN_ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     killed = _start(world, tmp_path / "resumed", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoints = tmp_path / "resumed" / "checkpoints"
     _wait_for_checkpoint(killed, checkpoints, 4)
@@ -100,6 +103,8 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
     assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
     output = straight.communicate()[0]
     assert straight.returncode == 0, output
+    # The straight run kept its compiled programs in the folder it was given, in this processor's subfolder.
+    assert [p.name for p in cache.iterdir()] == [processor_key()] and any((cache / processor_key()).iterdir())
 
     expected = read_metrics(tmp_path / "straight")
     got = read_metrics(tmp_path / "moved" / "resumed")

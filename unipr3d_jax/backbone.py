@@ -8,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from unipr3d_jax.attention import patch_positions
+from unipr3d_jax.attention import patch_positions, program_platform
 from unipr3d_jax.config import BackboneConfig
 from unipr3d_jax.dinov2 import DinoV2
 from unipr3d_jax.images import IMAGENET_MEAN, IMAGENET_STD, check_image_batch, to_unit_interval
@@ -134,11 +134,21 @@ class VGGTBackbone(nn.Module):
 def make_block(config: BackboneConfig, name: str, lora) -> Block:
     """One aggregator block (rematerialised as config.remat says), created in the calling module's scope."""
     c = config
-    block = Block if c.remat == "none" else nn.remat(Block, policy=_REMAT_POLICIES[c.remat],
-                                                     static_argnums=(4,))  # (self, x, positions, mask, det.)
+    remat = resolved_remat(c.remat)
+    block = Block if remat == "none" else nn.remat(Block, policy=_REMAT_POLICIES[remat],
+                                                   static_argnums=(4,))  # (self, x, positions, mask, det.)
     return block(c.num_heads, c.mlp_dim, AGGREGATOR_NORM_EPS, qk_norm=True, rope_frequency=c.rope_frequency,
                  layer_scale_init=AGGREGATOR_LAYER_SCALE_INIT, implementation=c.attention_implementation,
                  lora=lora, dtype=c.compute_dtype, name=name)
+
+
+def resolved_remat(remat: str) -> str:
+    """The policy "auto" stands for on the platform the program is built for: every block recomputed on GPU and
+    TPU, where the activations of a seq5 step would not fit otherwise, none on CPU (the host's memory, and the
+    parity runs). A forward pass compiles to the same program either way."""
+    if remat != "auto":
+        return remat
+    return "none" if program_platform() == "cpu" else "full"
 
 
 def run_pair(frame_block, global_block, tokens, positions, sequence_positions, key_mask, deterministic):

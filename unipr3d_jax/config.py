@@ -11,7 +11,7 @@ from unipr3d_jax.lora import LoRASettings
 ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn", "blockwise", "splash")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 # Rematerialisation of each aggregator block in the backward pass: what the forward keeps (jax.checkpoint policies).
-REMAT_POLICIES = ("none", "full", "dots")
+REMAT_POLICIES = ("auto", "none", "full", "dots")
 # Backbone fields that change how the model computes, not which weights it has.
 RUNTIME_FIELDS = ("attention_implementation", "compute_dtype", "remat")
 
@@ -62,7 +62,9 @@ class BackboneConfig:
     lora_dropout: float = 0.1
     # Matmul and attention inputs; the residual stream, norms, softmax and heads stay float32 (autocast-style).
     compute_dtype: str = "float32"
-    remat: str = "none"  # "full" recomputes each aggregator block; "dots" keeps its matmul outputs
+    # "full" recomputes each aggregator block in the backward pass; "dots" keeps its matmul outputs; "auto" is "full"
+    # on GPU and TPU (as the reference aggregator trains) and "none" on CPU (backbone.resolved_remat)
+    remat: str = "auto"
     # The `depth` frame/global block pairs as one scanned block (one compiled layer pair instead of `depth`): its
     # parameters are stacked along a leading layer axis under "layer_pairs" (unipr3d_jax.weights.layer_stacking).
     scan_layers: bool = False

@@ -25,6 +25,7 @@ import numpy as np
 from absl import app
 from ml_collections import config_flags
 
+from unipr3d_jax import compile_cache
 from unipr3d_jax.cli import exit_at_once, run_config_command
 from unipr3d_jax.config import ATTENTION_IMPLEMENTATIONS
 from unipr3d_jax.data.pipelines import InputStalled
@@ -107,6 +108,7 @@ def search_settings(config) -> tuple[SearchSettings, ProjectionSettings]:
 def run(config) -> dict:
     """The evaluations of `config`; their metrics on process 0 (other processes return an empty dict)."""
     initialize_distributed(config.distributed)
+    compile_cache.enable(config.compile_cache, "config.compile_cache")
     workdir = Path(config.workdir)
     lead = jax.process_index() == 0
     if lead:

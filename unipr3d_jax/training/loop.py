@@ -20,6 +20,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from unipr3d_jax import compile_cache
 from unipr3d_jax.config import UniPR3DConfig
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
@@ -122,6 +123,7 @@ class Run:
     def __init__(self, config):
         initialize_distributed(config.distributed)
         check_config(config)
+        compile_cache.enable(config.compile_cache, "config.compile_cache")
         self.config = config
         self.workdir = Path(config.workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)

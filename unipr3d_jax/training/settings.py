@@ -8,6 +8,7 @@ from pathlib import Path
 import jax
 from ml_collections import ConfigDict, config_dict
 
+from unipr3d_jax.compile_cache import default_folder
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, tiny_unipr3d
 from unipr3d_jax.data.registry import DATASETS, dataset_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
@@ -21,6 +22,8 @@ def base_config() -> ConfigDict:
     c = ConfigDict()
     c.workdir = "runs/train"  # checkpoints, metrics, the resolved config and the exported model; resumed from
     c.seed = 0
+    # Compiled programs are kept here (in a folder per processor) for the next run; "" compiles every time.
+    c.compile_cache = default_folder()
     # Several hosts: jax.distributed.initialize() before anything else, with the cluster found automatically (TPU,
     # Slurm, Open MPI) or, when coordinator_address is set, these explicit settings.
     c.distributed = ConfigDict(dict(DISTRIBUTED_DEFAULTS))

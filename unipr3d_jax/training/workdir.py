@@ -14,7 +14,8 @@ LOCK_FILE = "train.lock"
 # Everything else (model, data, loss, optimiser, batch, seed, stages, mesh) would make the checkpoint mean something
 # other than the workdir says.
 SAFE_TO_CHANGE = ("workdir", "max_steps", "max_bad_steps", "log_every_steps", "checkpoint.", "validation.every_steps",
-                  "validation.batch_size", "mining.batch_size", "data.workers", "data.stall_timeout", "data.read_ahead", "distributed.", "resume_with_changes",
+                  "validation.batch_size", "mining.batch_size", "data.workers", "data.stall_timeout", "data.read_ahead",
+                  "distributed.", "resume_with_changes", "compile_cache",
                   "data.source", "data.tfds_dir")  # the same images, from the folder or from its TFDS build
 
 
