@@ -28,6 +28,8 @@ from common import RESULTS, report  # noqa: E402
 GIB = 2 ** 30
 XLA, CUDNN, SPLASH = (f"--config.model.backbone.attention_implementation={k}" for k in ("xla", "cudnn", "splash"))
 EVAL_XLA, EVAL_CUDNN, EVAL_SPLASH = (f"--config.attention_implementation={k}" for k in ("xla", "cudnn", "splash"))
+# The settings the recipes had before the accelerator defaults (float32, no rematerialisation), kept for comparison
+NO_REMAT, FLOAT32 = "--config.model.backbone.remat=none", "--config.model.backbone.compute_dtype=float32"
 
 # (config, target, batch (None: the config's), settings, search the largest batch); the train recipes' batches
 # are rounded to the data axis where it has more devices than the recipe's batch divides. A train step takes
@@ -36,22 +38,35 @@ EVAL_XLA, EVAL_CUDNN, EVAL_SPLASH = (f"--config.attention_implementation={k}" fo
 CASES = [
     ("eval", "rtx4090:1", None, (EVAL_XLA,), True), ("eval", "rtx4090:1", None, (EVAL_CUDNN,), True),
     ("eval", "h100:1", None, (EVAL_XLA,), False), ("eval", "h100:1", None, (EVAL_CUDNN,), False),
-    ("seq5", "a100-80:1", None, (XLA,), False), ("seq5:bf16", "a100-80:1", None, (CUDNN,), False),
-    ("single_gsv", "a100-80:1", None, (XLA,), False), ("single_gsv:bf16", "a100-80:1", None, (CUDNN,), True),
+    ("seq5", "a100-80:1", None, (XLA, FLOAT32, NO_REMAT), False),
+    ("seq5:bf16", "a100-80:1", None, (CUDNN, NO_REMAT), False),
+    ("single_gsv", "a100-80:1", None, (XLA, FLOAT32, NO_REMAT), False),
+    ("single_gsv:bf16", "a100-80:1", None, (CUDNN, NO_REMAT), True),
     ("eval", "v5e:2x4", None, (EVAL_XLA,), False), ("eval", "v5e:2x4", None, (EVAL_SPLASH,), False),
-    ("seq5", "v5e:2x4", 8, (XLA,), False), ("seq5:bf16", "v5e:2x4", 8, (SPLASH,), False),
-    ("single_gsv", "v5e:2x4", 16, (XLA,), False), ("single_gsv:bf16", "v5e:2x4", 16, (SPLASH,), False),
-    ("seq5", "h100:8", 8, (XLA,), False), ("seq5:bf16", "h100:8", 8, (CUDNN,), False),
-    ("single_gsv", "h100:8", 16, (XLA,), False), ("single_gsv:bf16", "h100:8", 16, (CUDNN,), False),
+    ("seq5", "v5e:2x4", 8, (XLA, FLOAT32, NO_REMAT), False), ("seq5:bf16", "v5e:2x4", 8, (SPLASH, NO_REMAT), False),
+    ("single_gsv", "v5e:2x4", 16, (XLA, FLOAT32, NO_REMAT), False),
+    ("single_gsv:bf16", "v5e:2x4", 16, (SPLASH, NO_REMAT), False),
+    ("seq5", "h100:8", 8, (XLA, FLOAT32, NO_REMAT), False), ("seq5:bf16", "h100:8", 8, (CUDNN, NO_REMAT), False),
+    ("single_gsv", "h100:8", 16, (XLA, FLOAT32, NO_REMAT), False),
+    ("single_gsv:bf16", "h100:8", 16, (CUDNN, NO_REMAT), False),
     ("eval", "v5p:2x2x1", None, (EVAL_XLA,), False), ("eval", "v5p:2x2x1", None, (EVAL_SPLASH,), False),
-    ("seq5", "v5p:2x2x1", 4, (XLA,), False), ("seq5:bf16", "v5p:2x2x1", 4, (SPLASH,), False),
-    ("single_gsv", "v5p:2x2x1", 16, (XLA,), False), ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH,), False),
+    ("seq5", "v5p:2x2x1", 4, (XLA, FLOAT32, NO_REMAT), False), ("seq5:bf16", "v5p:2x2x1", 4, (SPLASH, NO_REMAT), False),
+    ("single_gsv", "v5p:2x2x1", 16, (XLA, FLOAT32, NO_REMAT), False),
+    ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH, NO_REMAT), False),
+    # Today's defaults, nothing overridden: bfloat16, the platform's fused kernel, every aggregator block
+    # rematerialised in training
+    ("seq5", "a100-80:1", None, (), False), ("single_gsv", "a100-80:1", None, (), False),
+    ("eval", "rtx4090:1", None, (), False),
 ]
 
 
 def case_name(config: str, target: str, settings: tuple) -> str:
-    kernel = next((s.rsplit("=", 1)[1] for s in settings if "attention_implementation" in s), "default")
-    return f"{config} {target} {kernel}"
+    kernel = _setting(settings, "attention_implementation")
+    return f"{config} {target} {kernel}" + (" remat=none" if NO_REMAT in settings else "")
+
+
+def _setting(settings: tuple, key: str) -> str:
+    return next((s.rsplit("=", 1)[1] for s in settings if key in s), "default")
 
 
 def run_case(config: str, target: str, batch: int | None, settings: tuple, search: bool) -> dict:
@@ -81,6 +96,7 @@ def run_case(config: str, target: str, batch: int | None, settings: tuple, searc
             "target": target, "devices": verdict["devices"], "batch": verdict["batch_size"],
             "images_per_batch": verdict["images_per_batch"], "dtype": verdict["compute_dtype"],
             "attention": verdict["attention"], "fused_calls": verdict["fused_calls"],
+            "remat": None if verdict["program"] != "train_step" else _setting(settings, "remat"),
             "argument_gib": gib("argument_bytes"), "temp_gib": gib("temp_bytes"), "total_gib": gib("total_bytes"),
             "usable_gib": verdict["usable_bytes"] / GIB, "fits": verdict["fits"], "searched": search,
             "largest_batch": found, "tflop_per_step": None if verdict["flops"] is None else verdict["flops"] / 1e12,

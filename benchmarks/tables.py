@@ -51,13 +51,14 @@ def _over_the_chip(message: str) -> str:
 
 def _plan_cells(r: dict) -> list[str]:
     if "error" in r:
-        return ["-"] * 10 + [f"does not compile: {r['error']}"]
+        return ["-"] * 11 + [f"does not compile: {r['error']}"]
     kernel = {"xla": "XLA", "default": "the platform's"}.get(r["attention"], r["attention"])
     if r["fused_calls"]:
         kernel += " (in the program)"
     memory = f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else _over_the_chip(r["compiler_message"])
     largest = ("none" if r["largest_batch"] is None else str(r["largest_batch"])) if r["searched"] else "-"
-    return [str(r["batch"]), r["dtype"], kernel, memory, f"{r['usable_gib']:.1f} GiB", "yes" if r["fits"] else "**no**",
+    remat = {None: "-", "default": "auto (full)"}.get(r.get("remat"), r.get("remat"))
+    return [str(r["batch"]), r["dtype"], kernel, remat, memory, f"{r['usable_gib']:.1f} GiB", "yes" if r["fits"] else "**no**",
             largest, "-" if r["tflop_per_step"] is None else f"{r['tflop_per_step']:,.1f}",
             *(["-", "-"] if not (r["estimated_s"] or 0) > 0 else  # libtpu's negative times are no estimate
               [ms(1000 * r["estimated_s"]), "-" if r["mfu_bound"] is None else percent(r["mfu_bound"])]),
@@ -151,8 +152,8 @@ TABLES = {
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
                    f"{r['peak_rss_GB']:.2f} GB", f"{r['peak_over_checkpoint']:.2f}", f"{r['convert_s']:.0f} s"])),
     "plan": (["plan"], [
-        "program", "target", "batch", "compute", "attention", "memory per device", "usable", "fits", "largest batch",
-        "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
+        "program", "target", "batch", "compute", "attention", "remat", "memory per device", "usable", "fits",
+        "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
         each(lambda r: [r["config"].split(":")[0] + (" train step" if r.get("program") == "train_step" else
                                                       " forward"), r["target"], *_plan_cells(r)])),
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],

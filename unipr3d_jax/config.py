@@ -36,6 +36,15 @@ def _from_dict(cls, values: dict[str, Any], source: str = "config"):
     return cls(**values)
 
 
+def platform_compute_dtype(platform: str | None = None) -> str:
+    """The compute dtype of loaded models, and of training where the recipe leaves it unset, on `platform` (default:
+    JAX's backend): bfloat16 (with float32 parameters) on GPUs and TPUs, where the fused attention kernels take it
+    and the recipes' steps fit; float32 on CPU, where bfloat16 matmuls are no faster and the parity tests run."""
+    import jax
+
+    return "float32" if (platform or jax.default_backend()) == "cpu" else "bfloat16"
+
+
 @dataclasses.dataclass(frozen=True)
 class BackboneConfig:
     """Sizes of the DINOv2 encoder and the VGGT aggregator.

@@ -12,7 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unipr3d_jax.config import UniPR3DConfig
+from unipr3d_jax.config import UniPR3DConfig, platform_compute_dtype
 from unipr3d_jax.inference import compiled_programs
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.sharding import abstract_on_mesh, batch_sharding, data_axis_size, make_mesh
@@ -20,7 +20,6 @@ from unipr3d_jax.training.data import batch_shapes
 from unipr3d_jax.training.loop import abstract_state, plan_stages, stage_optimizer
 from unipr3d_jax.training.settings import model_from_section
 from unipr3d_jax.training.step import compile_train_step, loss_function
-from unipr3d_jax.weights.loaders import inference_compute_dtype
 from unipr3d_jax.weights.model_dir import CONFIG_FILE, config_from_json
 
 TRAIN_STEP, EVAL_FORWARD = "train_step", "eval_forward"
@@ -64,7 +63,7 @@ def train_program(config, devices, batch_size: int | None = None) -> Program:
     if batch_size % data_axis_size(mesh):
         raise ValueError(f"batch size {batch_size} is not divisible by the {data_axis_size(mesh)} devices of the "
                          "data axis")
-    model_config = model_from_section(config)
+    model_config = model_from_section(config, mesh.devices.flat[0].platform)
     stage = plan_stages(config, 1)[0]
     optimizer, _ = stage_optimizer(config, stage, 1)  # the schedule's length changes no shape
     state, paths = abstract_state(mesh, model_config, optimizer, stage)
@@ -89,7 +88,7 @@ def eval_model_config(config, platform: str) -> UniPR3DConfig:
         model_config = config_from_json(path / CONFIG_FILE)
     else:
         model_config = UniPR3DConfig()
-    return model_config.replace(compute_dtype=config.compute_dtype or inference_compute_dtype(platform),
+    return model_config.replace(compute_dtype=config.compute_dtype or platform_compute_dtype(platform),
                                 attention_implementation=config.attention_implementation or None)
 
 

@@ -9,7 +9,7 @@ import jax
 from ml_collections import ConfigDict, config_dict
 
 from unipr3d_jax.compile_cache import default_folder
-from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, tiny_unipr3d
+from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, platform_compute_dtype, tiny_unipr3d
 from unipr3d_jax.data.registry import DATASETS, dataset_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS, SOURCES
@@ -75,16 +75,20 @@ def base_config() -> ConfigDict:
 
 def model_section(model: UniPR3DConfig) -> ConfigDict:
     section = ConfigDict(model.to_dict())
+    section.backbone.compute_dtype = ""  # unset: the platform's (config.platform_compute_dtype)
     # Typed, so that --config.model.backbone.attention_implementation=cudnn can set what defaults to None.
     section.backbone.attention_implementation = config_dict.placeholder(str)
     section.backbone.attention_implementation = model.backbone.attention_implementation
     return section
 
 
-def model_from_section(config: ConfigDict) -> UniPR3DConfig:
-    """The UniPR3DConfig of `config.model`; a field the dataclasses refuse is a ConfigError naming its key."""
+def model_from_section(config: ConfigDict, platform: str | None = None) -> UniPR3DConfig:
+    """The UniPR3DConfig of `config.model` on `platform` (default: JAX's backend), which decides an unset compute
+    dtype; a field the dataclasses refuse is a ConfigError naming its key."""
+    section = config.model.to_dict()
+    section["backbone"]["compute_dtype"] = section["backbone"]["compute_dtype"] or platform_compute_dtype(platform)
     try:
-        return UniPR3DConfig.from_dict(config.model.to_dict(), "config.model")
+        return UniPR3DConfig.from_dict(section, "config.model")
     except (TypeError, ValueError) as error:  # the dataclasses name their fields as BackboneConfig.<field>
         message = str(error).replace("BackboneConfig.", "config.model.backbone.").replace("HeadConfig.",
                                                                                           "config.model.heads.")

@@ -8,7 +8,7 @@ from pathlib import Path
 import jax
 
 from unipr3d_jax.backbone import VGGTBackbone
-from unipr3d_jax.config import RUNTIME_FIELDS, BackboneConfig, UniPR3DConfig
+from unipr3d_jax.config import RUNTIME_FIELDS, BackboneConfig, UniPR3DConfig, platform_compute_dtype
 from unipr3d_jax.lora import LORA_COLLECTION
 from unipr3d_jax.model import UniPR3D
 from unipr3d_jax.weights.checkpoint_files import open_checkpoint
@@ -26,7 +26,7 @@ def load_backbone(src: str | os.PathLike, **overrides) -> tuple[VGGTBackbone, di
     `unipr3d_jax.weights.hub`), converted in memory, or a model directory (written by `python -m
     unipr3d_jax.convert` or a training run). `overrides` are BackboneConfig fields: for a
     directory only runtime fields such as attention_implementation; for a checkpoint also num_heads /
-    dino_num_heads. `compute_dtype` defaults to `inference_compute_dtype()` (bfloat16 on accelerators, float32 on
+    dino_num_heads. `compute_dtype` defaults to `platform_compute_dtype()` (bfloat16 on accelerators, float32 on
     CPU), whatever the stored config says;
     `scan_layers=True` / `False` gives the scanned or per-block parameter layout, whichever is stored. Weights with
     NaN or infinite values are refused naming the tensors; `allow_non_finite=True` loads them anyway (both loaders).
@@ -67,16 +67,10 @@ def load_unipr3d(src: str | os.PathLike, stored_lora: str = "apply", lora_alpha:
     return UniPR3D(config), variables
 
 
-def inference_compute_dtype(platform: str | None = None) -> str:
-    """The default compute dtype of loaded models on `platform` (default: JAX's backend): bfloat16 (with float32
-    parameters) on GPUs and TPUs, float32 on CPU, where bfloat16 matmuls are no faster and the parity tests run."""
-    return "float32" if (platform or jax.default_backend()) == "cpu" else "bfloat16"
-
-
 def _load(src: Path, kind: type, overrides: dict):
     """(config, variables); compute_dtype and scan_layers (the parameter layout) are applied after reading, so a
     model stored in either layout loads in either."""
-    dtype = overrides.pop("compute_dtype", None) or inference_compute_dtype()
+    dtype = overrides.pop("compute_dtype", None) or platform_compute_dtype()
     scan = overrides.pop("scan_layers", None)
     allow_non_finite = overrides.pop("allow_non_finite", False)
     if src.is_dir():
