@@ -49,3 +49,16 @@ def test_extract_separate_frames_and_bad_files(tmp_path, fixtures_dir, capsys):
     assert extract_main([str(tmp_path / "broken.png"), "--checkpoint", checkpoint, "--image-size", "28x28",
                          "--out", str(out)]) == 1
     assert "broken.png: not a decodable image" in capsys.readouterr().err
+
+
+def test_the_attention_option_reaches_the_model(tmp_path, fixtures_dir, capsys):
+    image = tmp_path / "street.png"
+    import cv2
+
+    cv2.imwrite(str(image), render(Street.random(100.0, 5), 20.0, CONDITIONS["day"], (28, 42))[..., ::-1])
+    command = [str(image), "--checkpoint", str(fixtures_dir / "vggt_tiny.safetensors"), "--image-size", "28x42",
+               "--out", str(tmp_path / "features.npz")]
+    assert extract_main(command + ["--attention", "xla"]) == 0
+    capsys.readouterr()
+    assert extract_main(command + ["--attention", "splash"]) == 1
+    assert "'splash' is a tpu kernel; this program is built for cpu" in capsys.readouterr().err

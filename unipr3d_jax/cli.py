@@ -67,6 +67,13 @@ def add_image_size(parser: argparse.ArgumentParser, default: tuple[int, int], wh
                         help=f"{what} height x width (default {default[0]}x{default[1]})")
 
 
+def add_attention(parser: argparse.ArgumentParser) -> None:
+    from unipr3d_jax.config import ATTENTION_IMPLEMENTATIONS
+
+    parser.add_argument("--attention", choices=[k for k in ATTENTION_IMPLEMENTATIONS if k], default=None,
+                        help="how attention is computed (default: the platform's, docs/accelerators.md)")
+
+
 def add_batch_size(parser: argparse.ArgumentParser, default: int) -> None:
     parser.add_argument("--batch-size", type=positive_int, default=default, metavar="N",
                         help=f"items per batch (default {default})")

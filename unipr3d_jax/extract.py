@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unipr3d_jax.cli import add_image_size
+from unipr3d_jax.cli import add_attention, add_image_size
 from unipr3d_jax.data.decode import load_image
 from unipr3d_jax.images import check_image_range
 from unipr3d_jax.weights import load_backbone
@@ -42,6 +42,7 @@ def main(argv=None) -> int:
     parser.add_argument("images", nargs="+", type=Path, help="image files (frames of one sequence, in order)")
     parser.add_argument("--checkpoint", required=True, help="VGGT checkpoint file or converted directory")
     add_image_size(parser, (392, 518))
+    add_attention(parser)
     parser.add_argument("--layers", type=parse_layers, default=None, help="'last' (default), 'all' or 0,-1,...")
     parser.add_argument("--separate", action="store_true", help="treat every image as its own sequence")
     parser.add_argument("--out", type=Path, required=True, help="output .npz")
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
     try:
         frames = np.stack([load_image(p, args.image_size) for p in args.images])
         images = frames[:, None] if args.separate else frames[None]
-        model, variables = load_backbone(args.checkpoint)
+        model, variables = load_backbone(args.checkpoint, attention_implementation=args.attention)
         features = extract_features(model, variables, images, args.layers)
     except (ValueError, OSError) as error:  # unreadable images or weights, bad sizes
         print(f"error: {error}", file=sys.stderr)

@@ -84,7 +84,7 @@ def _build(args) -> int:
 
     process, processes = jax.process_index(), jax.process_count()
     split, lead = processes > 1, process == 0
-    model, variables = load_unipr3d(args.checkpoint)
+    model, variables = load_unipr3d(args.checkpoint, attention_implementation=args.attention)
     index = Path(args.index)
     old, old_parts = read_parts(index) if (index / INDEX_FILE).is_file() else (None, None)
     if old is not None and len(old_parts) != processes:

@@ -6,7 +6,8 @@ import argparse
 import math
 import sys
 
-from unipr3d_jax.cli import add_batch_size, add_image_size, exit_at_once, positive_float, positive_int
+from unipr3d_jax.cli import (add_attention, add_batch_size, add_image_size, exit_at_once, positive_float,
+                             positive_int)
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.retrieval.approximate import INDEX_KINDS, IndexSettings
 
@@ -54,6 +55,7 @@ def _parser() -> argparse.ArgumentParser:
                          "default: the UTM of \"@\"-format file names, when every image has one")
         sub.add_argument("--video-stride", type=positive_int, default=10, help="keep every n-th video frame")
         add_batch_size(sub, 8)
+        add_attention(sub)
         sub.add_argument("--stall-timeout", type=_seconds, default=DEFAULT_STALL_TIMEOUT, metavar="SECONDS",
                          help="stop, naming why, when a batch of images takes longer than this to read (a hung "
                          f"network mount, say); 0: wait for ever (default {DEFAULT_STALL_TIMEOUT:g})")

@@ -74,7 +74,7 @@ def query(args) -> int:
     own = _own_parts(parts, args)
     searchers = together(lambda: _searchers([parts[p] for p in own], args), jax.process_count() > 1)
     identity = meta["identity"]
-    model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"])
+    model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"], attention_implementation=args.attention)
     if model_identity(model, variables) != identity["model"]:
         raise ValueError(f"{index} was built by another model; query it with the same checkpoint")
     frames = together(lambda: list_frames(Path(args.images), Path(args.visualize or index) / "query_frames",
