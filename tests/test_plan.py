@@ -137,7 +137,8 @@ def test_unset_attention_is_the_platforms_fused_kernel_and_xla_with_a_warning_wh
     assert splash.fused_calls == ("splash_mha_fwd_segmented_no_residuals",)  # the forward kernel alone
     assert any("fmha" in call for call in cudnn.fused_calls)
     refused = (compile_for(tpu, build(_tiny_eval(tmp_path), tpu.devices, 1)),  # bfloat16 under 'highest'
-               compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny"), gpu.devices, 1)))  # a float32 step
+               compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny", **{"model.backbone.compute_dtype":
+                                                                              "float32"}), gpu.devices, 1)))
     assert [verdict.fused_calls for verdict in refused] == [(), ()]
     assert sorted(record.getMessage().split(",")[0] for record in caplog.records) == [
         "attention on gpu: XLA's attention instead of cudnn", "attention on tpu: XLA's attention instead of splash"]
