@@ -159,6 +159,10 @@ TABLES = {
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
                    each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
                                    seconds(r["per_million_images_s"]) if r.get("per_million_images_s") else "-"])),
+    "step-loop": (["step_loop"], [
+        "code", "loop per step", "step alone", "host work per step", "host share of the loop"],
+        each(lambda r: [f"{r['label']}", ms(r["loop_ms"]), ms(r["step_alone_ms"]), ms(r["host_ms"]),
+                        percent(r["host_fraction"])])),
     "train-step": (["train_step_tiny_56x70_S3"], [
         "compute", "remat", "compile", "step", "images/s", "XLA temp memory"],
         each(lambda r: [r["dtype"], r["remat"], seconds(r["compile_s"]), ms(r["step_ms"]), count(r["images_per_s"]),
