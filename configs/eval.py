@@ -7,9 +7,10 @@ import dataclasses
 
 from ml_collections import config_dict
 
+from unipr3d_jax.compile_cache import default_folder
+from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD
 from unipr3d_jax.retrieval.approximate import IndexSettings
 from unipr3d_jax.retrieval.projection import ProjectionSettings
-from unipr3d_jax.compile_cache import default_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 
 
@@ -37,7 +38,7 @@ def get_config(datasets: str = "msls_val"):
     config.image_size = (392, 518)
     config.batch_size = 8
     config.workers = 0  # decoding processes; 0 uses grain's read-ahead threads only
-    config.read_ahead = 4  # batches read ahead of the devices (in each worker process, with workers)
+    config.read_ahead = DEFAULT_READ_AHEAD  # batches read ahead of the devices (in each worker process, with workers)
     config.stall_timeout = 600  # seconds without a batch of images before the run stops naming why (0: wait)
     config.sequence_length = 5
     config.sequence_lengths = ()  # e.g. (3, 5, 10, 15): the paper's sweep over test-time sequence lengths

@@ -105,8 +105,8 @@ class TrainCheckpoints:
 
 
 class StopRequest:
-    """Set by SIGTERM (or SIGINT); the loop asks between steps, saves and stops. Several processes must stop at the
-    same step, which takes a collective: they agree every `every` steps only."""
+    """Set by SIGTERM (or SIGINT); the loop asks between steps, saves and stops. One process answers at every step;
+    several must stop at the same step, which takes a collective: they agree every `every` steps only."""
 
     def __init__(self, every: int = 1):
         self.signal: int | None = None

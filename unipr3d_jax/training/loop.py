@@ -212,7 +212,7 @@ class Run:
         model_config, state, position = self._start()
         model = UniPR3D(model_config)
         step = int(state.step)
-        stop = StopRequest(every=1 if jax.process_count() == 1 else self.config.log_every_steps)
+        stop = StopRequest(every=self.config.log_every_steps)
         stage = next((s for s in self.stages if s.start <= step < s.end), self.stages[-1])
         state, step_fn, schedule = self._enter_stage(state, stage, model, step)
         iterator, position = self._epoch_iterator(position, model, state)

@@ -10,6 +10,7 @@ from ml_collections import ConfigDict, config_dict
 
 from unipr3d_jax.compile_cache import default_folder
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, platform_compute_dtype, tiny_unipr3d
+from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD
 from unipr3d_jax.data.registry import DATASETS, dataset_folder
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS, SOURCES
@@ -40,7 +41,8 @@ def base_config() -> ConfigDict:
         kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
         negative_radius=25.0, num_positives=2, num_negatives=8, queries_per_epoch=4000, images_per_place=4,
         augment=True, workers=0, on_bad_image="raise",
-        read_ahead=4,  # batches read ahead of the step (in each worker process, with workers): the host's memory bound
+        # batches read ahead of the step (in each worker process, with workers): the host's memory bound
+        read_ahead=DEFAULT_READ_AHEAD,
         stall_timeout=600,  # seconds without a batch before the run stops naming the workers' state (0: wait)
         # "tfds": the images and tables from a TFDS build (python -m unipr3d_jax.data.build_tfds) in tfds_dir, its
         # <data-dir>/<dataset>/<version> folder, instead of the folder data.root
