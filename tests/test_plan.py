@@ -221,7 +221,8 @@ def test_targets_are_refused_by_name():
 @pytest.mark.slow
 def test_command_prints_the_table_and_writes_json(tmp_path):
     """The command end to end: eval's forward for the tiny model on one v5e chip, its row on stdout and in the
-    JSON; a bad target is one line and exit status 2."""
+    JSON, its FLOPs those of the same program with XLA's attention (splash's custom calls count none); a bad target
+    is one line and exit status 2."""
     if not compiler_installed("tpu"):
         pytest.skip(f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
     (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
@@ -238,6 +239,9 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     result = json.loads(out.read_text())
     verdict, = result["verdicts"]
     assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6
-    assert verdict["flops"] > 0 and 0 < verdict["mfu"] < 1 and result["machine"]["versions"]["libtpu"]
+    assert result["machine"]["versions"]["libtpu"] and verdict["mfu"] is None  # libtpu's estimate can't time splash
+    with_xla = build(_tiny_eval(tmp_path, sequence_length=2, image_size=(56, 70), attention_implementation="xla"),
+                     resolve("v5e:1x1").devices, 3)
+    assert verdict["flops"] == compiled_module.program_flops(with_xla.function.lower(*with_xla.args)) > 0
     bad = subprocess.run(command + ["--target", "v9:1"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "unknown chip 'v9'" in bad.stderr.strip().splitlines()[-1]

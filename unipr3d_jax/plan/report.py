@@ -29,7 +29,9 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
     for target in targets:
         _say(f"compiling {config_name} for {target.name} ({target.count} x {target.chip}) ...")
         verdict = compile_for(target, build(config, target.devices, batch_size))
-        if verdict.attention in FUSED_KERNEL_PLATFORM:  # the kernels' custom calls count no FLOPs
+        if uses_fused_kernel(verdict) or (verdict.attention == "default" and verdict.message):
+            # the kernels' custom calls count no FLOPs (and unset attention that ran out of the TPU's memory may
+            # have held one)
             same_with_xla = build(with_attention(config, "xla"), target.devices, verdict.batch_size)
             verdict = dataclasses.replace(verdict, flops=program_flops(same_with_xla.function.lower(
                 *same_with_xla.args)))
@@ -49,10 +51,16 @@ def mfu(verdict: Verdict, target: Target) -> float | None:
     peak: an upper bound on its model FLOPs utilisation. TPU only (GPU compiles give no estimate), and not with a
     fused kernel, whose time the estimate does not know."""
     peak = target.peak_flops.get("bfloat16")  # TPU matmuls run on the bfloat16 MXUs at the default precision
-    if (target.platform != "tpu" or verdict.attention in FUSED_KERNEL_PLATFORM or not verdict.flops
+    if (target.platform != "tpu" or uses_fused_kernel(verdict) or not verdict.flops
             or not verdict.estimated_seconds or not peak):
         return None
     return verdict.flops / verdict.devices / verdict.estimated_seconds / peak
+
+
+def uses_fused_kernel(verdict: Verdict) -> bool:
+    """Whether the program holds a fused attention kernel: one found in the compiled program, or one set explicitly
+    (a program that ran out of memory has no compiled text to look in)."""
+    return bool(verdict.fused_calls) or verdict.attention in FUSED_KERNEL_PLATFORM
 
 
 COLUMNS = ("program", "target", "batch", "dtype", "attention", "args GiB", "temp GiB", "total GiB", "usable GiB",
