@@ -247,7 +247,7 @@ def test_a_checkpoint_the_disk_refuses_is_one_error_and_the_earlier_ones_stay(tm
 
     checkpoints = TrainCheckpoints(tmp_path, every_steps=1, keep=3)
     state = {"w": np.arange(4, dtype=np.float32)}
-    assert checkpoints.save(1, state, {"epoch": 0})
+    assert checkpoints.save(1, state, {"epoch": 0}, "sha")
 
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device")
@@ -255,10 +255,11 @@ def test_a_checkpoint_the_disk_refuses_is_one_error_and_the_earlier_ones_stay(tm
     monkeypatch.setattr(checkpoints._manager, "save", full_disk)
     with pytest.raises(CheckpointWriteError, match=r"cannot write the checkpoint of step 2 \(\[Errno 28\] No space "
                                                    r"left on device\); the earlier checkpoints \[1\] are intact"):
-        checkpoints.save(2, state, {"epoch": 0})
+        checkpoints.save(2, state, {"epoch": 0}, "sha")
     monkeypatch.undo()
-    restored, data = checkpoints.restore(1, state)
+    restored, data, frozen = checkpoints.restore(1, state)
     np.testing.assert_array_equal(restored["w"], state["w"])
+    assert data == {"epoch": 0} and frozen == "sha"
     checkpoints.close()
 
 

@@ -12,16 +12,18 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 from flax import traverse_util
 from jax._src.array import ArrayImpl
+from safetensors.numpy import load_file, save_file
 
 from jax_processes import jax_process_env
 from unipr3d_jax import load_backbone, load_unipr3d
 from unipr3d_jax.compile_cache import processor_key
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data.synthetic import write_gsv_cities, write_msls
-from unipr3d_jax.training.checkpoints import TrainCheckpoints
+from unipr3d_jax.training.checkpoints import FrozenWeightsChanged, TrainCheckpoints
 from unipr3d_jax.training.loop import PendingMetrics, Run, TrainingDiverged
 from unipr3d_jax.training.metrics_log import read_metrics
 from unipr3d_jax.training.model_init import initial_model
@@ -177,11 +179,11 @@ def test_a_diverged_run_stops_at_the_step_that_diverged_before_saving_past_it(wo
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A real 3 MiB filesystem (a tmpfs; mounting one needs root): room for one checkpoint of the tiny run, not
-    two."""
+    """A real 1.6 MB filesystem (a tmpfs; mounting one needs root): room for one checkpoint of the tiny run (about
+    1 MB), not two."""
     disk = tmp_path / "small_disk"
     disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)], capture_output=True,
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1600k", "tmpfs", str(disk)], capture_output=True,
                              text=True)
     if mounted.returncode:
         pytest.skip(f"this machine does not let the tests mount a tmpfs ({mounted.stderr.strip()})")
@@ -354,6 +356,55 @@ def test_single_frame_recipe_trains_only_the_last_blocks_and_heads(world, tmp_pa
     records = read_metrics(tmp_path / "run")
     assert len(records) == 3 and all(np.isfinite(r["loss"]) and 0 <= r["batch_acc"] <= 1 for r in records)
 
+
+def _bytes_under(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+
+
+@pytest.mark.slow
+def test_a_checkpoint_holds_what_the_stages_train_and_resumes_only_on_the_weights_it_started_from(world, tmp_path,
+                                                                                                 fixtures_dir):
+    """The two-stage recipe from converted VGGT weights: its checkpoint holds the heads and the adapters (trained in
+    one stage or the other), not the frozen backbone; a resume puts the state back whole from the weights, and
+    refuses weights other than those the checkpoint was trained on."""
+    backbone = tmp_path / "vggt_tiny.safetensors"
+    shutil.copy(fixtures_dir / "vggt_tiny.safetensors", backbone)
+    config = _load_config("configs/seq5.py", "tiny,two_stage")
+    config.init.backbone = str(backbone)
+    config.data.root = str(world / "msls")
+    config.data.cities = ("trondheim",)
+    config.workdir = str(tmp_path / "run")
+    config.mesh.devices = 1
+    config.validation.dataset = ""
+    run = Run(config)
+    _, state, position = run._start()
+    run._save(3, state, position, force=True)
+    run.checkpoints.wait()
+    run.close()
+    saved = ocp.StandardCheckpointer().metadata(tmp_path / "run" / "checkpoints" / "3" / "state").item_metadata.tree
+    assert sorted(saved["variables"]) == ["lora", "params"]
+    assert sorted(saved["variables"]["params"]) == ["dino_salad_head", "geo_salad_head"]
+    state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
+    assert _bytes_under(tmp_path / "run" / "checkpoints" / "3") < 0.5 * state_bytes
+
+    resumed = Run(config)
+    _, back, _ = resumed.restore(3)
+    resumed.close()
+    expected, got = (traverse_util.flatten_dict(jax.device_get(s.variables)) for s in (state, back))
+    assert got.keys() == expected.keys()
+    for path in expected:
+        np.testing.assert_array_equal(got[path], expected[path], err_msg="/".join(path))
+
+    tensors = load_file(str(backbone))
+    key = next(k for k in sorted(tensors) if "frame_blocks" in k and tensors[k].dtype == np.float32)
+    tensors[key] = tensors[key] + np.float32(1e-3)  # frozen in both stages
+    save_file(tensors, str(backbone))
+    other = Run(config)
+    with pytest.raises(FrozenWeightsChanged, match=r"checkpoint 3 in .*checkpoints was trained on other frozen "
+                                                   r"weights \(sha256 [0-9a-f]{16}\.\.\.\) than the run starts "
+                                                   r"from now .*config.init.backbone='.*vggt_tiny.safetensors'"):
+        other.restore(3)
+    other.close()
 
 def test_released_config_without_data_fails_fast_naming_the_key(tmp_path):
     started = time.monotonic()

@@ -1,4 +1,9 @@
-"""Training checkpoints: the train state and the data position in one Orbax checkpoint per step.
+"""Training checkpoints: what a run changes of its train state, the data position and the fingerprint of the
+weights it keeps frozen, in one Orbax checkpoint per step.
+
+A checkpoint holds the variables some stage of the run trains, the optimiser state, the RNG and the counters; the
+frozen rest (converted VGGT weights, 3.45 GiB of the 3.63 GiB of a seq5 state) is what the run started from and is
+read from there again on resume, after its fingerprint is checked against the checkpoint's.
 
 Orbax writes each checkpoint into a temporary directory and renames it when complete, so a run killed during a
 save still has its previous checkpoint; `latest_step` only sees complete ones. SIGTERM (preemption) asks the loop
@@ -7,11 +12,14 @@ to save at the next step boundary and stop.
 
 from __future__ import annotations
 
+import hashlib
 import signal
 from pathlib import Path
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
+from flax import traverse_util
 
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.training.step import TrainState
@@ -24,6 +32,20 @@ class CheckpointWriteError(OSError):
 
 class CheckpointReadError(ValueError):
     """A checkpoint that does not read back whole (missing or truncated files)."""
+
+
+class FrozenWeightsChanged(ValueError):
+    """The frozen weights a run starts from are not those its checkpoint was trained on."""
+
+
+def fingerprint(variables: dict) -> str:
+    """sha256 of a variable tree: every leaf's path, dtype, shape and bytes, in path order."""
+    digest = hashlib.sha256()
+    for path, leaf in sorted(traverse_util.flatten_dict(variables).items()):
+        value = np.ascontiguousarray(jax.device_get(leaf))
+        digest.update(f"{'/'.join(path)}:{value.dtype.str}:{value.shape};".encode())
+        digest.update(memoryview(value).cast("B"))
+    return digest.hexdigest()
 
 
 class TrainCheckpoints:
@@ -66,14 +88,16 @@ class TrainCheckpoints:
         """Whether `save` at this step writes without being forced."""
         return step % self._every == 0 and step != self._last_saved
 
-    def save(self, step: int, state: TrainState, data_state: dict, force: bool = False) -> bool:
-        """Starts a save (asynchronously) at every `every_steps`-th step, or when `force`d, unless this step is
-        saved already; returns whether it did."""
+    def save(self, step: int, state: TrainState, data_state: dict, frozen_fingerprint: str,
+             force: bool = False) -> bool:
+        """Starts a save (asynchronously) of `state` (the part of the train state that changes) at every
+        `every_steps`-th step, or when `force`d, unless this step is saved already; returns whether it did."""
         if step == self._last_saved or not (force or self.due(step)):
             return False
         try:
-            self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                             data=ocp.args.JsonSave(data_state)), force=True)
+            self._manager.save(step, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state),
+                frozen=ocp.args.JsonSave({"fingerprint": frozen_fingerprint})), force=True)
         except Exception as error:  # noqa: BLE001 - a full or read-only disk surfaces as many error types
             raise self._write_error(step, error) from error
         self._last_saved = step
@@ -83,16 +107,18 @@ class TrainCheckpoints:
         return CheckpointWriteError(f"{self._manager.directory}: cannot write the checkpoint of step {step} "
                                     f"({first_line(error)}); the earlier checkpoints {self.all_steps()} are intact")
 
-    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict]:
-        """The state at `step` with the structure, dtypes and shardings of `like`, and the data position."""
+    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict, str]:
+        """The saved state at `step` with the structure, dtypes and shardings of `like`, the data position, and the
+        fingerprint of the frozen weights it was trained on."""
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
+                state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
+                frozen=ocp.args.JsonRestore()))
         except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for damaged files
             raise CheckpointReadError(f"checkpoint {step} cannot be read ({first_line(error)}) in "
                                       f"{self._manager.directory}") from error
-        return restored.state, restored.data
+        return restored.state, restored.data, restored.frozen["fingerprint"]
 
     def wait(self) -> None:
         try:

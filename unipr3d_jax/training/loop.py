@@ -1,6 +1,7 @@
 """The training run: stages of micro-steps with checkpoints, resume, guard rails, logging and validation.
 
-A run's workdir holds everything it needs to continue: `checkpoints/` (train state + data position),
+A run's workdir holds everything it needs to continue, with the weights it started from: `checkpoints/` (the
+trained part of the train state, the data position, the frozen weights' fingerprint),
 `model_config.json` (the model being trained), `config.json` (the resolved settings), `metrics.jsonl` and
 `tensorboard/`. Starting the same command again resumes from the latest complete checkpoint; at the end the model
 is exported to `model/`, loadable with `load_unipr3d` and `eval.py`.
@@ -28,11 +29,13 @@ from unipr3d_jax.inference import Describer
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.sharding import abstract_on_mesh, global_batch, initialize_distributed, make_mesh, put_on_mesh
 from unipr3d_jax.training import mining
-from unipr3d_jax.training.checkpoints import CheckpointReadError, StopRequest, TrainCheckpoints
+from unipr3d_jax.training.checkpoints import (CheckpointReadError, FrozenWeightsChanged, StopRequest,
+                                              TrainCheckpoints, fingerprint)
 from unipr3d_jax.training.data import TrainingData
 from unipr3d_jax.training.metrics_log import MetricsLog
 from unipr3d_jax.training.model_init import initial_model
-from unipr3d_jax.training.optimizer import learning_rate_schedule, make_optimizer, split_variables, trainable_paths
+from unipr3d_jax.training.optimizer import (learning_rate_schedule, make_optimizer, merge_variables, split_variables,
+                                            trainable_paths)
 from unipr3d_jax.training.settings import ConfigError, check_config
 from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
 from unipr3d_jax.training.step import TrainState, compile_train_step, loss_function, new_state
@@ -157,18 +160,29 @@ class Run:
 
     def _start(self):
         """(model config, state, data position) from the latest checkpoint, or fresh."""
-        latest = self.checkpoints.latest_step()
-        model_config_path = self.workdir / MODEL_CONFIG_FILE
-        if latest is None:
-            model_config, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
-            if jax.process_index() == 0:
-                model_config_path.write_text(config_to_json(model_config) + "\n")
-            stage = self.stages[0]
-            optimizer, _ = self._optimizer(stage)
-            paths = trainable_paths(variables, stage.trainable)
-            state = put_on_mesh(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
-            return model_config, state, {"epoch": 0, "iterator": None, "mined": None}
-        return self._restore_newest_readable()
+        if self.checkpoints.latest_step() is not None:
+            return self._restore_newest_readable()
+        model_config, variables = self._initial_model()
+        if jax.process_index() == 0:
+            (self.workdir / MODEL_CONFIG_FILE).write_text(config_to_json(model_config) + "\n")
+        stage = self.stages[0]
+        optimizer, _ = self._optimizer(stage)
+        paths = trainable_paths(variables, stage.trainable)
+        state = put_on_mesh(self.mesh, new_state(variables, optimizer, paths, self.config.seed))
+        return model_config, state, {"epoch": 0, "iterator": None, "mined": None}
+
+    def _initial_model(self) -> tuple[UniPR3DConfig, dict]:
+        """The model config and variables the run starts from (a resume starts from them too: its checkpoints hold
+        only what the stages train), with the fingerprint of their frozen part kept for the checkpoints."""
+        model_config, variables = initial_model(self.config, jax.random.PRNGKey(self.config.seed + 1))
+        self._trained = frozenset().union(*(trainable_paths(variables, s.trainable) for s in self.stages))
+        _, frozen = split_variables(variables, self._trained)
+        self._frozen_fingerprint = fingerprint(frozen)
+        return model_config, variables
+
+    def _save(self, step: int, state: TrainState, position: dict, force: bool = False) -> None:
+        trained, _ = split_variables(state.variables, self._trained)
+        self.checkpoints.save(step, state.replace(variables=trained), position, self._frozen_fingerprint, force=force)
 
     def _restore_newest_readable(self):
         """The newest checkpoint that reads back whole; a damaged one is reported in one line, set aside, and the one
@@ -184,13 +198,23 @@ class Run:
                                          "read; move the directory away to start again")
 
     def restore(self, step: int):
-        """(model config, state, data position) of this run's checkpoint at `step`."""
-        model_config_path = self.workdir / MODEL_CONFIG_FILE
-        model_config = config_from_json(model_config_path)
+        """(model config, state, data position) of this run's checkpoint at `step`, on the frozen weights the run
+        starts from, which must be those it was trained on."""
+        model_config = config_from_json(self.workdir / MODEL_CONFIG_FILE)
+        _, variables = self._initial_model()
         stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
         like, _ = abstract_state(self.mesh, model_config, optimizer, stage)
-        state, position = self.checkpoints.restore(step, like)
+        saved, position, recorded = self.checkpoints.restore(
+            step, like.replace(variables=split_variables(like.variables, self._trained)[0]))
+        if recorded != self._frozen_fingerprint:
+            raise FrozenWeightsChanged(
+                f"checkpoint {step} in {self.workdir / 'checkpoints'} was trained on other frozen weights (sha256 "
+                f"{recorded[:16]}...) than the run starts from now ({self._frozen_fingerprint[:16]}..., from "
+                f"config.init.backbone={self.config.init.backbone!r}, config.init.heads={self.config.init.heads!r} "
+                "and the seed): put back the weights it started from, or train in a new workdir")
+        _, frozen = split_variables(variables, self._trained)
+        state = saved.replace(variables=merge_variables(saved.variables, put_on_mesh(self.mesh, frozen)))
         _log.warning("resumed from %s at step %d", self.workdir / "checkpoints", step)
         return model_config, state, position
 
@@ -237,7 +261,7 @@ class Run:
                 if stopping or self._sync_due(step):
                     window.flush(self._record)  # before any checkpoint: none is saved past a diverged step
                     bar.set_postfix(self._postfix)
-                    self.checkpoints.save(step, state, position, force=stopping)
+                    self._save(step, state, position, force=stopping)
                     if self._validation_due(step):
                         self._validate(model, state, step)
                     window.restart_clock()  # a window's time is its steps', not the saves' or the validations'
@@ -247,7 +271,7 @@ class Run:
                 if step < self.total_steps:  # to the devices while the step runs
                     batch, iterator, position = self._next_batch(iterator, position, model, state)
             else:
-                self.checkpoints.save(step, state, position, force=True)
+                self._save(step, state, position, force=True)
             self.checkpoints.wait()
         finally:
             bar.close()
