@@ -3,6 +3,7 @@ FLOPs, and on TPU the compiler's own estimate of the step time; the largest batc
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import re
 import time
@@ -54,7 +55,8 @@ def compile_for(target: Target, program: Program) -> Verdict:
     start, lowered = time.perf_counter(), None
     try:
         lowered = program.function.lower(*program.args)
-        compiled = lowered.compile(dict(target.compiler_options))
+        with _not_kept():
+            compiled = lowered.compile(dict(target.compiler_options))
     except Exception as error:  # XlaRuntimeError, or JAX's own refusals while lowering
         seconds = time.perf_counter() - start
         text = str(error)
@@ -75,6 +77,19 @@ def compile_for(target: Target, program: Program) -> Verdict:
                    alias_bytes=memory.alias_size_in_bytes, temp_bytes=memory.temp_size_in_bytes, total_bytes=total,
                    flops=program_flops(lowered), estimated_seconds=estimate,
                    fused_calls=fused_calls(compiled.as_text()))
+
+
+@contextlib.contextmanager
+def _not_kept():
+    """No entry in JAX's persistent compilation cache (JAX_COMPILATION_CACHE_DIR, a run's config.compile_cache):
+    a program compiled for compile-only devices cannot be read back from it (the read fails and warns), so writing
+    one would only fill the disk."""
+    previous = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
+    try:
+        yield
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", previous)
 
 
 def program_flops(lowered) -> float | None:
