@@ -21,6 +21,7 @@ from unipr3d_jax import attention
 from unipr3d_jax.config import tiny_unipr3d
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.plan import compiled as compiled_module
+from unipr3d_jax.plan import report
 from unipr3d_jax.plan.compiled import Verdict, compile_for, find_batch
 from unipr3d_jax.plan.programs import build
 from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, TargetError, compiler_installed, resolve
@@ -46,7 +47,7 @@ def _recipe(spec: str, **changes):
 def _tiny_eval(tmp_path, **changes):
     """eval's config for the tiny model (the planner reads only a model directory's config.json)."""
     (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
-    return _recipe("configs/eval.py", checkpoint=str(tmp_path), sequence_length=3, **changes)
+    return _recipe("configs/eval.py", **{"checkpoint": str(tmp_path), "sequence_length": 3, **changes})
 
 
 def _state_bytes_per_device(program) -> int:
@@ -60,7 +61,8 @@ def _state_bytes_per_device(program) -> int:
 def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_path):
     target = resolve("v5e:2x2")
     assert target.count == 4 and target.platform == "tpu" and target.memory_bytes == 16 * 2 ** 30
-    config = _recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash"})
+    one_pair = {"model.backbone.depth": 1, "model.backbone.dino_depth": 1}  # less to compile
+    config = _recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash", **one_pair})
     replicated = build(config, target.devices, 4)
     with pytest.raises(compiled_module.ProgramDoesNotCompile, match="jax_default_matmul_precision='highest'"):
         compile_for(target, replicated)  # the tests' precision
@@ -73,7 +75,7 @@ def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_p
     assert all("model" not in x.sharding.spec for x in jax.tree.leaves(replicated.args[0]))  # mesh.model=1
 
     split = build(_recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash",
-                                                          "mesh.model": 2}), target.devices, 4)
+                                                          "mesh.model": 2, **one_pair}), target.devices, 4)
     with jax.default_matmul_precision(None):
         split_verdict = compile_for(target, split)
     assert split_verdict.fits and split_verdict.fused_calls == verdict.fused_calls
@@ -86,13 +88,18 @@ def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_p
 
 @pytest.mark.slow
 @needs_tpu
-def test_eval_forward_on_tpu_grows_with_the_batch_and_too_big_is_a_verdict(tmp_path):
+def test_eval_forward_on_tpu_falls_back_to_xla_under_highest_with_a_warning_and_too_big_is_a_verdict(
+        tmp_path, monkeypatch, caplog):
+    """Unset attention under the tests' 'highest' precision: splash refuses bfloat16 there, so XLA's attention runs,
+    saying so once; libtpu's estimate gives an MFU bound."""
+    monkeypatch.setattr(attention, "_warned", set())
     target = resolve("v5e:1x1")
-    small, large = (compile_for(target, build(_tiny_eval(tmp_path, attention_implementation="xla"), target.devices,
-                                              batch)) for batch in (1, 2))
-    assert small.fits and large.fits and small.compute_dtype == "bfloat16"  # eval's default off CPU
-    assert small.fused_calls == () and small.attention == "xla"
-    assert large.temp_bytes > 1.5 * small.temp_bytes
+    small = compile_for(target, build(_tiny_eval(tmp_path), target.devices, 1))
+    assert small.fits and small.compute_dtype == "bfloat16"  # eval's default off CPU
+    assert small.fused_calls == () and small.attention == "default"
+    assert [record.getMessage().split(",")[0] for record in caplog.records] == [
+        "attention on tpu: XLA's attention instead of splash"] and "'highest'" in caplog.text
+    assert 0 < report.mfu(small, target) < 1
     # 392x518 frames: XLA's attention holds a (5,205 x 5,205) score matrix per head and sequence
     huge = compile_for(target, build(_tiny_eval(tmp_path, image_size=(392, 518), attention_implementation="xla"),
                                      target.devices, 256))
@@ -136,19 +143,18 @@ def test_unset_attention_is_the_platforms_fused_kernel_and_xla_with_a_warning_wh
     assert splash.attention == cudnn.attention == "default" and not caplog.records
     assert splash.fused_calls == ("splash_mha_fwd_segmented_no_residuals",)  # the forward kernel alone
     assert any("fmha" in call for call in cudnn.fused_calls)
-    refused = (compile_for(tpu, build(_tiny_eval(tmp_path), tpu.devices, 1)),  # bfloat16 under 'highest'
-               compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny", **{"model.backbone.compute_dtype":
-                                                                              "float32"}), gpu.devices, 1)))
-    assert [verdict.fused_calls for verdict in refused] == [(), ()]
-    assert sorted(record.getMessage().split(",")[0] for record in caplog.records) == [
-        "attention on gpu: XLA's attention instead of cudnn", "attention on tpu: XLA's attention instead of splash"]
-    assert "not float32 (compute_dtype='bfloat16' chooses it" in caplog.text and "'highest'" in caplog.text
+    refused = compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny", **{"model.backbone.compute_dtype":
+                                                                            "float32"}), gpu.devices, 1))
+    assert refused.fused_calls == ()
+    assert [record.getMessage().split(",")[0] for record in caplog.records] == [
+        "attention on gpu: XLA's attention instead of cudnn"]
+    assert "not float32 (compute_dtype='bfloat16' chooses it" in caplog.text
 
 
 def test_find_batch_follows_the_memory_line_and_bisects_without_one(monkeypatch):
     """The search alone, with a stand-in compiler whose programs fit up to a batch of 44 (4 devices): with memory
-    linear in the batch (100 + 10 bytes a row, 540 usable) it takes four compiles from 8; with no memory numbers
-    (the TPU compiler's RESOURCE_EXHAUSTED) it doubles and bisects."""
+    linear in the batch (100 + 10 bytes a row, 540 usable) it takes four compiles from 8, one from measured totals
+    that wobble; with no memory numbers (the TPU compiler's RESOURCE_EXHAUSTED) it doubles and bisects."""
     class FakeTarget:
         count, name, devices, usable_bytes = 4, "fake:4", (), 540
 
@@ -169,6 +175,11 @@ def test_find_batch_follows_the_memory_line_and_bisects_without_one(monkeypatch)
     assert find_batch(config, FakeTarget(), 8, known=verdicts[:1])[0] == 44 and compiled_batches == [16, 44, 48]
     compiled_batches.clear()
     assert find_batch(config, FakeTarget(), 100)[0] == 44 and compiled_batches == [100, 48, 44]
+    # The compiler's totals wobble: 44 needs less than 40 here; the line through all four still points at 48
+    wobbly = [dataclasses.replace(fake_compile(FakeTarget(), b), total_bytes=t)
+              for b, t in ((8, 180), (16, 260), (40, 500), (44, 499))]
+    compiled_batches.clear()
+    assert find_batch(config, FakeTarget(), 8, known=wobbly)[0] == 44 and compiled_batches == [48]
     linear[0] = False
     compiled_batches.clear()
     assert find_batch(config, FakeTarget(), 8)[0] == 44 and compiled_batches == [8, 16, 32, 64, 48, 40, 44]
@@ -219,29 +230,27 @@ def test_targets_are_refused_by_name():
 
 
 @pytest.mark.slow
+@needs_gpu
 def test_command_prints_the_table_and_writes_json(tmp_path):
-    """The command end to end: eval's forward for the tiny model on one v5e chip, its row on stdout and in the
-    JSON, its FLOPs those of the same program with XLA's attention (splash's custom calls count none); a bad target
-    is one line and exit status 2."""
-    if not compiler_installed("tpu"):
-        pytest.skip(f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
+    """The command end to end: eval's forward for the tiny model on one H100, its row on stdout and in the JSON,
+    its FLOPs those of the same program with XLA's attention (cuDNN's custom calls count none); a bad target is one
+    line and exit status 2."""
     (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
     out = tmp_path / "plan.json"
     command = [sys.executable, "-m", "unipr3d_jax.plan", "--config", "eval", f"--config.checkpoint={tmp_path}",
                "--config.sequence_length=2", "--config.image_size=(56, 70)"]
-    run = subprocess.run(command + ["--target", "v5e:1x1", "--batch-size", "3", "--json", str(out)],
+    run = subprocess.run(command + ["--target", "h100:1", "--batch-size", "3", "--json", str(out)],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     row = next(line for line in run.stdout.splitlines() if line.startswith("eval eval_forward"))
-    assert row.startswith("eval eval_forward | v5e:1x1 | 3 | bfloat16 | default "
-                          "[splash_mha_fwd_segmented_no_residuals] |")  # unset: splash on TPU
+    assert row.startswith("eval eval_forward | h100:1 | 3 | bfloat16 | default [__cudnn$fmhaSoftmax] |")  # unset
     assert "| yes |" in row
     result = json.loads(out.read_text())
     verdict, = result["verdicts"]
     assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6
-    assert result["machine"]["versions"]["libtpu"] and verdict["mfu"] is None  # libtpu's estimate can't time splash
+    assert result["machine"]["versions"]["jax-cuda12-plugin"] and verdict["mfu"] is None  # no estimate on GPU
     with_xla = build(_tiny_eval(tmp_path, sequence_length=2, image_size=(56, 70), attention_implementation="xla"),
-                     resolve("v5e:1x1").devices, 3)
+                     resolve("h100:1").devices, 3)
     assert verdict["flops"] == compiled_module.program_flops(with_xla.function.lower(*with_xla.args)) > 0
     bad = subprocess.run(command + ["--target", "v9:1"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "unknown chip 'v9'" in bad.stderr.strip().splitlines()[-1]

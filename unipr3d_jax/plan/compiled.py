@@ -9,6 +9,7 @@ import re
 import time
 
 import jax
+import numpy as np
 
 from unipr3d_jax.plan.programs import Program, build, is_training_config
 from unipr3d_jax.plan.targets import Target
@@ -147,14 +148,12 @@ def find_batch(config, target: Target, start: int, on_verdict=None,
 def _next_batch(verdicts: dict, low: int | None, high: int | None, step: int, usable: int) -> int:
     """The batch to compile next inside the bracket (low, high): the linear estimate, else double, halve or split."""
     lowest, highest = (low or 0) + step, (high - step if high is not None else MAX_BATCH // step * step)
-    measured = sorted((b, v.total_bytes) for b, v in verdicts.items() if v.total_bytes is not None)
-    near = sorted(measured, key=lambda point: abs(point[0] - (low or high)))[:2]
+    measured = [(b, v.total_bytes) for b, v in verdicts.items() if v.total_bytes is not None]
     guess = None
-    if len(near) == 2 and near[0][0] != near[1][0]:
-        (b0, t0), (b1, t1) = near
-        slope = (t1 - t0) / (b1 - b0)
+    if len(measured) >= 2:
+        slope, intercept = np.polyfit(*zip(*measured), 1)
         if slope > 0:
-            guess = int((b0 + (usable - t0) / slope) // step * step)
+            guess = int((usable - intercept) / slope)
     if guess is None:
         guess = low * 2 if high is None else (high // 2 if low is None else (low + high) // 2)
     return min(max(guess // step * step, lowest), highest)
