@@ -54,8 +54,8 @@ CASES = [
     ("single_gsv", "v5p:2x2x1", 16, (XLA, FLOAT32, NO_REMAT), False),
     ("single_gsv:bf16", "v5p:2x2x1", 16, (SPLASH, NO_REMAT), False),
     # Today's defaults, nothing overridden: bfloat16, the platform's fused kernel, every aggregator block
-    # rematerialised in training
-    ("seq5", "a100-80:1", None, (), False), ("single_gsv", "a100-80:1", None, (), False),
+    # rematerialised in training; the train steps' largest batch on the A100
+    ("seq5", "a100-80:1", None, (), True), ("single_gsv", "a100-80:1", None, (), True),
     ("eval", "rtx4090:1", None, (), False),
 ]
 

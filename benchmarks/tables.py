@@ -52,7 +52,10 @@ def _over_the_chip(message: str) -> str:
 def _plan_cells(r: dict) -> list[str]:
     if "error" in r:
         return ["-"] * 11 + [f"does not compile: {r['error']}"]
-    kernel = {"xla": "XLA", "default": "the platform's"}.get(r["attention"], r["attention"])
+    kernel = {"xla": "XLA"}.get(r["attention"], r["attention"])
+    if r["attention"] == "default":  # named by the kernel found in the compiled program
+        calls = " ".join(r["fused_calls"])
+        kernel = "unset: " + ("cudnn" if "fmha" in calls else "splash" if "splash" in calls else "XLA")
     if r["fused_calls"]:
         kernel += " (in the program)"
     memory = f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else _over_the_chip(r["compiler_message"])
@@ -151,6 +154,13 @@ TABLES = {
         "source", "checkpoint", "converted (Orbax)", "peak RSS", "peak / checkpoint", "conversion time"],
         each(lambda r: [f"`.{r['format']}`", f"{r['checkpoint_GB']:.2f} GB", f"{r['converted_GB']:.2f} GB",
                    f"{r['peak_rss_GB']:.2f} GB", f"{r['peak_over_checkpoint']:.2f}", f"{r['convert_s']:.0f} s"])),
+    "dropout-rng": (["dropout_rng"], [
+        "train step", "random numbers", "TFLOP", "FLOP per number", "step time", "against dropout with threefry"],
+        each(lambda r: [r["step"], "-" if r.get("numbers") is None else f"{r['numbers']:,}",
+                        "-" if r.get("tflop") is None else f"{r['tflop']:,.3g}",
+                        "-" if r.get("flop_per_number") is None else f"{r['flop_per_number']:,.0f}",
+                        "-" if r.get("step_s") is None else ms(1000 * r["step_s"]),
+                        "-" if r.get("relative") is None else f"{r['relative']:.2f}"])),
     "plan": (["plan"], [
         "program", "target", "batch", "compute", "attention", "remat", "memory per device", "usable", "fits",
         "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
