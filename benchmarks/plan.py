@@ -57,6 +57,7 @@ CASES = [
     # rematerialised in training; the train steps' largest batch on the A100
     ("seq5", "a100-80:1", None, (), True), ("single_gsv", "a100-80:1", None, (), True),
     ("eval", "rtx4090:1", None, (), False),
+    ("seq5:scan", "a100-80:1", None, (), False),  # the 24 layer pairs as one scanned block
 ]
 
 

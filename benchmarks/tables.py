@@ -49,6 +49,13 @@ def _over_the_chip(message: str) -> str:
     return f"temporaries {found[1]} GiB > {found[2]} GiB (compiler)" if found else "over the chip (compiler)"
 
 
+def _plan_program(r: dict) -> str:
+    """The config with any variant but bf16 (the compute column shows it), and the program."""
+    name, _, variant = r["config"].partition(":")
+    shown = f"{name} ({variant})" if variant and variant != "bf16" else name
+    return shown + (" train step" if r.get("program") == "train_step" else " forward")
+
+
 def _plan_cells(r: dict) -> list[str]:
     if "error" in r:
         return ["-"] * 11 + [f"does not compile: {r['error']}"]
@@ -164,8 +171,7 @@ TABLES = {
     "plan": (["plan"], [
         "program", "target", "batch", "compute", "attention", "remat", "memory per device", "usable", "fits",
         "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
-        each(lambda r: [r["config"].split(":")[0] + (" train step" if r.get("program") == "train_step" else
-                                                      " forward"), r["target"], *_plan_cells(r)])),
+        each(lambda r: [_plan_program(r), r["target"], *_plan_cells(r)])),
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
                    each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
                                    seconds(r["per_million_images_s"]) if r.get("per_million_images_s") else "-"])),
