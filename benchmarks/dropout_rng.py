@@ -48,12 +48,7 @@ def random_numbers(jaxpr) -> int:
 
 def _step(spec: str, changes: dict, batch: int | None, devices):
     config = load_config_file(f"{REPO / 'configs' / spec}")
-    for key, value in changes.items():
-        section = config
-        *parents, last = key.split(".")
-        for parent in parents:
-            section = section[parent]
-        section[last] = value
+    config.update_from_flattened_dict(changes)
     return build(config, devices, batch)
 
 

@@ -188,20 +188,22 @@ class Run:
         """The newest checkpoint that reads back whole; a damaged one is reported in one line, set aside, and the one
         before it tried."""
         steps = self.checkpoints.all_steps()
+        _, variables = self._initial_model()  # read once for every checkpoint tried
         for step in reversed(steps):
             try:
-                return self.restore(step)
+                return self.restore(step, variables)
             except CheckpointReadError as error:
                 kept = self.checkpoints.set_aside(step)
                 _log.warning("%s; kept as %s, trying the previous one", error, kept)
         raise TrainingCheckpointsDamaged(f"{self.workdir / 'checkpoints'}: none of the checkpoints {steps} can be "
                                          "read; move the directory away to start again")
 
-    def restore(self, step: int):
+    def restore(self, step: int, variables: dict | None = None):
         """(model config, state, data position) of this run's checkpoint at `step`, on the frozen weights the run
-        starts from, which must be those it was trained on."""
+        starts from (`variables`, read again when not given), which must be those it was trained on."""
         model_config = config_from_json(self.workdir / MODEL_CONFIG_FILE)
-        _, variables = self._initial_model()
+        if variables is None:
+            _, variables = self._initial_model()
         stage = stage_producing(self.stages, step)
         optimizer, _ = self._optimizer(stage)
         like, _ = abstract_state(self.mesh, model_config, optimizer, stage)
