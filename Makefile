@@ -21,9 +21,11 @@ demo: $(VENV)/.installed
 CPU_KEY := $(shell grep -m2 -E '^(model name|flags)' /proc/cpuinfo 2>/dev/null | sha1sum | cut -c1-12)
 KEPT_PROGRAMS := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.cache/jax-tests/$(CPU_KEY)
 
-# The suite compiles at LLVM's lowest optimisation level, which takes a third off its time; XLA's own optimisations,
-# and so the maths, are those users run. The numerical tests run once more at the default level (test-other-cpu).
-SUITE_FLAGS := XLA_FLAGS="$(XLA_FLAGS) --xla_backend_optimization_level=0"
+# The suite compiles for speed of compiling: at LLVM's lowest optimisation level, and with XLA's older elemental
+# emitters for fusions instead of its MLIR fusion emitters (each takes about a third off a compile). XLA's HLO passes
+# are those users run; the machine code may round differently in the last bits. The numerical tests run once more
+# with XLA's defaults (test-other-cpu). tests/jax_processes.py gives the processes the tests start the same flags.
+SUITE_FLAGS := XLA_FLAGS="$(XLA_FLAGS) --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 
 # The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed

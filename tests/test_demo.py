@@ -32,10 +32,9 @@ def get_config():
     return c
 """)
     workdir = tmp_path / "demo"
-    # At XLA's default optimisation level: 30 training steps and four evaluations pay for its longer compile.
     finished = subprocess.run([sys.executable, "-m", "unipr3d_jax.demo", "--config", str(config), "--workdir",
                                str(workdir), "--train-frames", "16", "--val-frames", "24", "--workers", "1"],
-                              env=jax_process_env(4, fast_compile=False), capture_output=True, text=True, timeout=900)
+                              env=jax_process_env(4), capture_output=True, text=True, timeout=900)
     assert finished.returncode == 0, finished.stderr[-3000:]
     out = finished.stdout
     assert "| sequence of 5 | untrained |" in out and "| single frame | trained |" in out
