@@ -54,10 +54,20 @@ def _command(world, workdir, steps):
             f"--config.data.root={world / 'msls'}", "--config.data.cities=('trondheim',)",
             f"--config.workdir={workdir}", f"--config.max_steps={steps}", "--config.checkpoint.every_steps=4",
             "--config.validation.dataset=", "--config.mesh.devices=1", "--config.model.backbone.depth=1",
-            "--config.model.backbone.dino_depth=1"]
+            "--config.model.backbone.dino_depth=1", f"--config.compile_cache={world / 'compiled'}"]
 
 
 RUN_ENV = jax_process_env()  # one device; these runs are compared only with each other
+
+
+@pytest.fixture(scope="module")
+def straight(world, tmp_path_factory):
+    """The workdir of 8 steps never stopped, which the resumed runs must reproduce (tests only read it). It is
+    the first of this module's runs to compile: the others read its programs back from the world's cache."""
+    workdir = tmp_path_factory.mktemp("straight")
+    run = subprocess.run(_command(world, workdir, 8), capture_output=True, text=True, env=RUN_ENV)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return workdir
 
 
 def _start(world, workdir, steps, **kwargs):
@@ -80,10 +90,7 @@ def _largest_lora_b(state) -> float:
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_is_exact(world, tmp_path):
-    cache = tmp_path / "compiled"
-    straight = subprocess.Popen(_command(world, tmp_path / "straight", 8) + [f"--config.compile_cache={cache}"],
-                                env=RUN_ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def test_resume_after_sigkill_is_exact(world, straight, tmp_path):
     killed = _start(world, tmp_path / "resumed", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoints = tmp_path / "resumed" / "checkpoints"
     _wait_for_checkpoint(killed, checkpoints, 4)
@@ -103,16 +110,15 @@ def test_resume_after_sigkill_is_exact(world, tmp_path):
                              env=RUN_ENV)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
-    output = straight.communicate()[0]
-    assert straight.returncode == 0, output
-    # The straight run kept its compiled programs in the folder it was given, in this processor's subfolder.
+    # The runs kept their compiled programs in the folder they were given, in this processor's subfolder.
+    cache = world / "compiled"
     assert [p.name for p in cache.iterdir()] == [processor_key()] and any((cache / processor_key()).iterdir())
 
-    expected = read_metrics(tmp_path / "straight")
+    expected = read_metrics(straight)
     got = read_metrics(tmp_path / "moved" / "resumed")
     assert [r["step"] for r in got] == list(range(1, 9))
     assert [r["loss"] for r in got] == [r["loss"] for r in expected]
-    a, b = _variables(tmp_path / "straight"), _variables(tmp_path / "moved" / "resumed")
+    a, b = _variables(straight), _variables(tmp_path / "moved" / "resumed")
     assert a.keys() == b.keys()
     for path in a:
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
@@ -192,8 +198,8 @@ def small_disk(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(world, tmp_path, small_disk):
-    straight = _start(world, tmp_path / "straight", 8, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(world, straight, tmp_path,
+                                                                             small_disk):
     full = subprocess.run(_command(world, small_disk / "run", 8), capture_output=True, text=True, env=RUN_ENV)
     lines = [line for line in full.stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
     assert full.returncode == 2 and len(lines) == 1, full.stderr[-3000:]  # one line: no traceback, no log
@@ -203,33 +209,31 @@ def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(wo
     shutil.copytree(small_disk / "run", moved)
     resumed = subprocess.run(_command(world, moved, 8), capture_output=True, text=True, env=RUN_ENV)
     assert resumed.returncode == 0 and "at step 4" in resumed.stderr, resumed.stderr[-3000:]
-    assert straight.wait() == 0
-    assert [r["loss"] for r in read_metrics(moved)] == [r["loss"] for r in read_metrics(tmp_path / "straight")]
-    a, b = _variables(tmp_path / "straight"), _variables(moved)
+    assert [r["loss"] for r in read_metrics(moved)] == [r["loss"] for r in read_metrics(straight)]
+    a, b = _variables(straight), _variables(moved)
     for path in a:
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
 
 
 @pytest.mark.slow
 def test_a_damaged_latest_checkpoint_is_set_aside_and_the_run_resumes_from_the_one_before_from_tfds(world,
+                                                                                                   straight,
                                                                                                    tmp_path):
-    import shutil
-
-    first = subprocess.run(_command(world, tmp_path, 8), capture_output=True, text=True, env=RUN_ENV)
-    assert first.returncode == 0, first.stderr
-    expected = [r["loss"] for r in read_metrics(tmp_path)]
-    state = tmp_path / "checkpoints" / "8" / "state"
+    workdir = tmp_path / "run"
+    shutil.copytree(straight, workdir)
+    expected = [r["loss"] for r in read_metrics(workdir)]
+    state = workdir / "checkpoints" / "8" / "state"
     shutil.rmtree(state)
     state.mkdir()  # what a disk failure or a partial copy leaves
     # Resumed from the TFDS build of the same folder: the same tuples, so the same losses.
     from_records = [f"--config.data.tfds_dir={world / 'tfds' / 'msls' / '1.0.0'}", "--config.data.source=tfds"]
-    again = subprocess.run(_command(world, tmp_path, 8) + from_records, capture_output=True, text=True,
+    again = subprocess.run(_command(world, workdir, 8) + from_records, capture_output=True, text=True,
                            env=RUN_ENV)
     assert again.returncode == 0, again.stderr
     assert "checkpoint 8 cannot be read" in again.stderr and "8.damaged" in again.stderr
-    assert "at step 4" in again.stderr and (tmp_path / "checkpoints" / "8.damaged").is_dir()
-    assert [r["loss"] for r in read_metrics(tmp_path)] == expected  # steps 5-8 again, exactly
-    assert TrainCheckpoints(tmp_path / "checkpoints", 4, 3).latest_step() == 8
+    assert "at step 4" in again.stderr and (workdir / "checkpoints" / "8.damaged").is_dir()
+    assert [r["loss"] for r in read_metrics(workdir)] == expected  # steps 5-8 again, exactly
+    assert TrainCheckpoints(workdir / "checkpoints", 4, 3).latest_step() == 8
 
 
 @pytest.mark.slow
@@ -265,7 +269,7 @@ def test_stopped_decoding_workers_end_the_run_with_one_error_line(world, tmp_pat
     log = tmp_path / "stderr.txt"
     with open(log, "w") as stderr:
         run = subprocess.Popen(_command(world, tmp_path / "run", 200) + ["--config.data.workers=2",
-                                                                          "--config.data.stall_timeout=30"],
+                                                                          "--config.data.stall_timeout=10"],
                                env=RUN_ENV, stdout=subprocess.DEVNULL, stderr=stderr)
     workers = []
     try:
@@ -283,7 +287,7 @@ def test_stopped_decoding_workers_end_the_run_with_one_error_line(world, tmp_pat
                    for worker in workers), "the stopped workers outlived the run"
     errors = [line for line in stderr.splitlines() if line.startswith("error:")]
     assert "Traceback" not in stderr and len(errors) == 1 and errors[0].startswith(
-        "error: no batch came from the input pipeline in 30 s (config.data.stall_timeout); it is 2 of its 2 worker "
+        "error: no batch came from the input pipeline in 10 s (config.data.stall_timeout); it is 2 of its 2 worker "
         f"processes alive (pids {', '.join(map(str, workers))})"), stderr[-2000:]
 
 
