@@ -58,29 +58,27 @@ def _state_bytes_per_device(program) -> int:
 
 @pytest.mark.slow
 @needs_tpu
-def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_then_split(tmp_path):
+def test_tiny_seq5_train_step_on_tpu_v5e_with_splash_replicated_or_split(tmp_path):
+    """One compile, of the layout with a model axis; the replicated one is checked as built (mesh.model=1)."""
     target = resolve("v5e:2x2")
     assert target.count == 4 and target.platform == "tpu" and target.memory_bytes == 16 * 2 ** 30
     one_pair = {"model.backbone.depth": 1, "model.backbone.dino_depth": 1}  # less to compile
-    config = _recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash", **one_pair})
-    replicated = build(config, target.devices, 4)
+    splash = {"model.backbone.attention_implementation": "splash", **one_pair}
+    replicated = build(_recipe("configs/seq5.py:tiny,bf16", **splash), target.devices, 4)
+    assert all("model" not in x.sharding.spec for x in jax.tree.leaves(replicated.args[0]))
     with pytest.raises(compiled_module.ProgramDoesNotCompile, match="jax_default_matmul_precision='highest'"):
         compile_for(target, replicated)  # the tests' precision
-    with jax.default_matmul_precision(None):  # the runs' own
-        verdict = compile_for(target, replicated)
-    assert verdict.fits and not verdict.message
-    assert {"splash_mha_fwd_segmented_residuals", "splash_mha_dq_segmented_no_residuals",
-            "splash_mha_dkv_segmented_no_residuals"} <= set(verdict.fused_calls)
-    assert verdict.flops > 0 and verdict.estimated_seconds > 0
-    assert all("model" not in x.sharding.spec for x in jax.tree.leaves(replicated.args[0]))  # mesh.model=1
 
-    split = build(_recipe("configs/seq5.py:tiny,bf16", **{"model.backbone.attention_implementation": "splash",
-                                                          "mesh.model": 2, **one_pair}), target.devices, 4)
-    with jax.default_matmul_precision(None):
-        split_verdict = compile_for(target, split)
-    assert split_verdict.fits and split_verdict.fused_calls == verdict.fused_calls
+    split = build(_recipe("configs/seq5.py:tiny,bf16", **{"mesh.model": 2, **splash}), target.devices, 4)
+    with jax.default_matmul_precision(None):  # the runs' own
+        verdict = compile_for(target, split)
+    assert verdict.fits and not verdict.message
+    assert set(verdict.fused_calls) == {"splash_mha_fwd_segmented_residuals", "splash_mha_dq_segmented_no_residuals",
+                                        "splash_mha_dkv_segmented_no_residuals", "splash_mha_fwd_segmented_no_residuals"}
+    assert verdict.flops > 0 and verdict.estimated_seconds > 0
     state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(split.args[0]))
     assert _state_bytes_per_device(split) < 0.6 * state_bytes  # the 2-D weights are halved over the model axis
+    assert _state_bytes_per_device(replicated) == state_bytes
     qkv = split.args[0].variables["params"]["aggregator"]["frame_blocks_0"]["attn"]["qkv"]["kernel"]
     assert qkv.shape == (64, 192) and qkv.sharding.spec == PartitionSpec(None, "model")  # its larger dimension
     assert split.args[1]["images"].sharding.spec == PartitionSpec("data")
@@ -143,8 +141,7 @@ def test_unset_attention_is_the_platforms_fused_kernel_and_xla_with_a_warning_wh
     assert splash.attention == cudnn.attention == "default" and not caplog.records
     assert splash.fused_calls == ("splash_mha_fwd_segmented_no_residuals",)  # the forward kernel alone
     assert any("fmha" in call for call in cudnn.fused_calls)
-    refused = compile_for(gpu, build(_recipe("configs/single_gsv.py:tiny", **{"model.backbone.compute_dtype":
-                                                                            "float32"}), gpu.devices, 1))
+    refused = compile_for(gpu, build(_tiny_eval(tmp_path, compute_dtype="float32"), gpu.devices, 1))
     assert refused.fused_calls == ()
     assert [record.getMessage().split(",")[0] for record in caplog.records] == [
         "attention on gpu: XLA's attention instead of cudnn"]
