@@ -29,12 +29,12 @@ SUITE_FLAGS := XLA_FLAGS="$(XLA_FLAGS) --xla_backend_optimization_level=0 --xla_
 
 # The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 	$(MAKE) --no-print-directory test-other-cpu
 
 # Everything but the tests marked slow: the edit-test loop (docs/development.md gives its time on each machine).
 test-fast: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
 
 # The fixtures, the parity, the model directory, the export and the equivalences with XLA's code for another
 # instruction set (AVX by default; OTHER_ISA=SSE4_2 for the oldest): results must not depend on the processor.
@@ -44,7 +44,7 @@ NUMERICAL_TESTS := tests/test_backbone_parity.py tests/test_unipr3d_parity.py te
 	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py \
 	tests/test_projection.py tests/test_sharded_search.py tests/test_approximate.py
 test-other-cpu: $(VENV)/.installed
-	$(KEPT_PROGRAMS) XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" $(NUMERICAL_TESTS)
+	$(KEPT_PROGRAMS) XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow" $(NUMERICAL_TESTS)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --preset tiny --image-size 70x98 --frames 3 --batch-size 2 --repeats 10

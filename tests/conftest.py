@@ -29,6 +29,23 @@ jax.config.update("jax_default_matmul_precision", "highest")
 FIXTURES = Path(__file__).parent / "fixtures"
 
 
+# The Makefile runs the suite on 2 workers a file at a time (--dist loadfile --no-loadscope-reorder, so in this
+# order): the files that take a minute or more go first, longest first (their times on 2026-12-21), and the short
+# ones fill in around them instead of one worker finishing its last long file alone.
+LONGEST_FIRST = ("test_training.py", "test_plan.py", "test_demo.py", "test_place_index.py",
+                 "test_multiprocess_place_index.py", "test_export.py", "test_eval.py", "test_multiprocess_training.py",
+                 "test_multiprocess_eval.py", "test_notebooks.py", "test_eval_resume.py", "test_precision_and_remat.py",
+                 "test_unipr3d_properties.py", "test_resume_identity.py")
+
+
+def pytest_collection_modifyitems(items):
+    missing = [name for name in LONGEST_FIRST if not (Path(__file__).parent / name).is_file()]
+    if missing:
+        raise pytest.UsageError(f"tests/conftest.py: LONGEST_FIRST names files that do not exist: {missing}")
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the others keep their order
+
+
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES
