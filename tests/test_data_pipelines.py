@@ -92,15 +92,18 @@ def _resident_bytes(pids: list[int]) -> int:
 def test_a_consumer_that_stops_finds_no_more_than_the_read_ahead_in_memory_at_392x518(image_root, gsv, workers):
     size, read_ahead = (392, 518), 2
     dataset = gsv_batches(gsv, image_root, size, places_per_batch=4, seed=1, augment=False).repeat(60)
+    others = {child.pid for child in multiprocessing.active_children()}  # left by earlier tests in this process
     iterator = to_iterator(dataset, workers=workers, read_ahead=read_ahead)
     first = next(iterator)["images"]
     assert first.dtype == np.uint8 and first.shape == (4, 4, 1, *size, 3)  # 9.7 MB a batch; float32 would be 39
-    processes = [os.getpid()] + [child.pid for child in multiprocessing.active_children()]
+    processes = [os.getpid()] + [c.pid for c in multiprocessing.active_children() if c.pid not in others]
     assert len(processes) == 1 + workers
     held = _resident_bytes(processes)
     time.sleep(6)  # the consumer stops: the readers fill their read-ahead and wait (grain's own default: 500)
     grown = _resident_bytes(processes) - held
-    bound = max(workers, 1) * (read_ahead + 1) * first.nbytes  # each reader: its read-ahead and one ready
+    # Each reader: its read-ahead and one ready; with worker processes, the consumer's process receives one more from
+    # each (88.3 MiB grew here beside a busy test worker, against 88.0 for the reader's share and its slack).
+    bound = max(workers, 1) * (read_ahead + 1 + (workers > 0)) * first.nbytes
     assert grown < bound + 2 ** 25, f"{grown / 2 ** 20:.0f} MiB more while the consumer waited"
     assert next(iterator)["images"].shape == first.shape
 

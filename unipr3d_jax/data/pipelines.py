@@ -204,16 +204,18 @@ def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0,
         dataset = dataset.to_iter_dataset(read_options(read_ahead))
     if workers > 0:
         dataset = dataset.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=1))
+    others = {child.pid for child in multiprocessing.active_children()}  # this process's other children
     iterator = iter(dataset)
-    return _Watched(iterator, stall_timeout, workers, setting) if stall_timeout > 0 else iterator
+    return _Watched(iterator, stall_timeout, workers, setting, others) if stall_timeout > 0 else iterator
 
 
 class _Watched:
     """A grain iterator whose every next() is awaited for at most `timeout` seconds (on a daemon thread, so a
     stuck read cannot keep the process from exiting)."""
 
-    def __init__(self, iterator, timeout: float, workers: int, setting: str):
+    def __init__(self, iterator, timeout: float, workers: int, setting: str, others: set[int]):
         self.iterator, self.timeout, self.workers, self.setting = iterator, timeout, workers, setting
+        self.others = others
 
     def __iter__(self):
         return self
@@ -240,7 +242,7 @@ class _Watched:
         if self.workers == 0:
             state = "read in this process by grain's threads (no worker processes)"
         else:
-            alive = sorted(child.pid for child in multiprocessing.active_children())
+            alive = sorted(c.pid for c in multiprocessing.active_children() if c.pid not in self.others)
             state = (f"{len(alive)} of its {self.workers} worker processes alive"
                      + (f" (pids {', '.join(map(str, alive))})" if alive else ""))
         return (f"no batch came from the input pipeline in {self.timeout:g} s ({self.setting}); it is "
