@@ -27,14 +27,18 @@ KEPT_PROGRAMS := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.cache/jax-tests/$(CPU_KEY)
 # with XLA's defaults (test-other-cpu). tests/jax_processes.py gives the processes the tests start the same flags.
 SUITE_FLAGS := XLA_FLAGS="$(XLA_FLAGS) --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 
+# Two workers, a file each at a time, in the order tests/conftest.py gives (longest first; xdist would reorder them
+# by their number of tests).
+PYTEST_2_WORKERS := -q -n 2 --dist loadfile --no-loadscope-reorder
+
 # The suite, then its numerical part once more with XLA generating code for an older CPU.
 test: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest $(PYTEST_2_WORKERS)
 	$(MAKE) --no-print-directory test-other-cpu
 
 # Everything but the tests marked slow: the edit-test loop (docs/development.md gives its time on each machine).
 test-fast: $(VENV)/.installed
-	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
+	$(KEPT_PROGRAMS) $(SUITE_FLAGS) $(PY) -m pytest $(PYTEST_2_WORKERS) -m "not slow"
 
 # The fixtures, the parity, the model directory, the export and the equivalences with XLA's code for another
 # instruction set (AVX by default; OTHER_ISA=SSE4_2 for the oldest): results must not depend on the processor.
@@ -44,7 +48,7 @@ NUMERICAL_TESTS := tests/test_backbone_parity.py tests/test_unipr3d_parity.py te
 	tests/test_export.py tests/test_unipr3d_import.py tests/test_precision_and_remat.py tests/test_retrieval.py \
 	tests/test_projection.py tests/test_sharded_search.py tests/test_approximate.py
 test-other-cpu: $(VENV)/.installed
-	$(KEPT_PROGRAMS) XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow" $(NUMERICAL_TESTS)
+	$(KEPT_PROGRAMS) XLA_FLAGS=--xla_cpu_max_isa=$(OTHER_ISA) $(PY) -m pytest $(PYTEST_2_WORKERS) -m "not slow" $(NUMERICAL_TESTS)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/backbone.py --preset tiny --image-size 70x98 --frames 3 --batch-size 2 --repeats 10

@@ -204,9 +204,10 @@ def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0,
         dataset = dataset.to_iter_dataset(read_options(read_ahead))
     if workers > 0:
         dataset = dataset.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=1))
+    if stall_timeout <= 0:
+        return iter(dataset)
     others = {child.pid for child in multiprocessing.active_children()}  # this process's other children
-    iterator = iter(dataset)
-    return _Watched(iterator, stall_timeout, workers, setting, others) if stall_timeout > 0 else iterator
+    return _Watched(iter(dataset), stall_timeout, workers, setting, others)
 
 
 class _Watched:
