@@ -38,7 +38,9 @@ def _brute_force(database, queries, k):
     """float64 squared distances and the k nearest, in the order of the evaluation's predictions."""
     database, queries = np.asarray(database, np.float64), np.asarray(queries, np.float64)
     distances = (queries ** 2).sum(1)[:, None] - 2 * queries @ database.T + (database ** 2).sum(1)[None]
-    ranking = np.argsort(distances, axis=1, kind="stable")[:, :k]
+    nearest = np.argpartition(distances, k - 1, axis=1)[:, :k]  # a full sort of Nordland's rows took 20 s
+    nearest_distances = np.take_along_axis(distances, nearest, axis=1)
+    ranking = np.take_along_axis(nearest, np.lexsort((nearest, nearest_distances), axis=1), axis=1)  # ties by index
     return np.take_along_axis(distances, ranking, axis=1), ranking
 
 
