@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
 import time
 from pathlib import Path
 
 import jax
+
+
+@contextlib.contextmanager
+def _torch_unimportable():
+    """tensorboardX's package imports torch where it is installed (2 to 3 s of a run's start), only to accept torch
+    tensors, which these records never are; a None in sys.modules makes that import fail as if torch were absent."""
+    if "torch" in sys.modules:
+        yield
+        return
+    sys.modules["torch"] = None
+    try:
+        yield
+    finally:
+        del sys.modules["torch"]
 
 
 class MetricsLog:
@@ -18,7 +34,8 @@ class MetricsLog:
             return
         # tensorboardX's plain events file: its SummaryWriter adds a writer thread and an exit hook, which retry (and
         # print) a flush that a full disk refused
-        from tensorboardX.event_file_writer import EventsWriter
+        with _torch_unimportable():
+            from tensorboardX.event_file_writer import EventsWriter
 
         self._jsonl = open(Path(workdir) / "metrics.jsonl", "a")
         (Path(workdir) / "tensorboard").mkdir(exist_ok=True)
