@@ -45,9 +45,11 @@ def _recipe(spec: str, **changes):
 
 
 def _tiny_eval(tmp_path, **changes):
-    """eval's config for the tiny model (the planner reads only a model directory's config.json)."""
+    """eval's config for the tiny model on the tiny recipes' images (the planner reads only a model directory's
+    config.json). At eval's 392x518 a forward pass took 19 s to compile for a v5e here, at 56x70 6 s."""
     (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
-    return _recipe("configs/eval.py", **{"checkpoint": str(tmp_path), "sequence_length": 3, **changes})
+    return _recipe("configs/eval.py", **{"checkpoint": str(tmp_path), "sequence_length": 3, "image_size": (56, 70),
+                                         **changes})
 
 
 def _state_bytes_per_device(program) -> int:
@@ -118,8 +120,9 @@ def test_tiny_train_step_and_eval_forward_on_two_h100s_with_cudnn(tmp_path):
     state_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
     assert train.argument_bytes == state_bytes + sum(x.size * x.dtype.itemsize for x in batch.values()) // 2
     assert train.alias_bytes == state_bytes  # the donated state
-    small, large = (compile_for(target, build(_tiny_eval(tmp_path, attention_implementation="cudnn"),
-                                              target.devices, batch)) for batch in (3, 8))
+    # eval's frames: at 56x70 the temporaries are mostly a fixed 4.6 MB, and grow 9 % from 4 sequences to 8
+    full_size = _tiny_eval(tmp_path, attention_implementation="cudnn", image_size=(392, 518))
+    small, large = (compile_for(target, build(full_size, target.devices, batch)) for batch in (3, 8))
     assert small.batch_size == 4  # rounded up to the data axis, as the Describer does
     assert any("fmha" in call for call in small.fused_calls) and small.fits
     assert large.temp_bytes > 1.25 * small.temp_bytes
