@@ -48,15 +48,6 @@ def fingerprint(variables: dict) -> str:
     return digest.hexdigest()
 
 
-def _write_replicated_arrays_whole() -> None:
-    """Orbax's default for a replicated array: each replica writes a slice of it, which a device-to-host copy per
-    device makes faster on accelerators. CPU devices share the host's memory: the slices only add a dispatched slice
-    per array and device (a tiny model's save on 4 CPU devices took 2.4 s, 1.2 s written whole). Orbax keeps its
-    type handlers in one registry for the process; this changes how arrays are written, not what."""
-    ocp.type_handlers.register_type_handler(jax.Array, ocp.type_handlers.ArrayHandler(use_replica_parallel=False),
-                                            override=True)
-
-
 class TrainCheckpoints:
     """Saves every `every_steps` steps (and when forced), keeps the last `keep`, restores the latest."""
 
@@ -67,8 +58,6 @@ class TrainCheckpoints:
         # a view of a buffer the next (donating) step reuses, so CPU runs save synchronously.
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                enable_async_checkpointing=jax.default_backend() != "cpu")
-        if jax.default_backend() == "cpu":
-            _write_replicated_arrays_whole()
         self._manager = ocp.CheckpointManager(Path(directory).absolute(), options=options)
         quiet_orbax_failures()  # a failed save is raised here as CheckpointWriteError, one line
         self._every = every_steps
