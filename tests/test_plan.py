@@ -136,14 +136,13 @@ def test_tiny_train_step_and_eval_forward_on_two_h100s_with_cudnn(tmp_path):
 @needs_gpu
 def test_unset_attention_is_the_platforms_fused_kernel_and_xla_with_a_warning_where_it_refuses(tmp_path, monkeypatch,
                                                                                             caplog):
+    """cuDNN as the unset attention on GPU, without a warning: test_command_prints_the_table_and_writes_json."""
     monkeypatch.setattr(attention, "_warned", set())
     tpu, gpu = resolve("v5e:1x1"), resolve("h100:1")
     with jax.default_matmul_precision(None):
         splash = compile_for(tpu, build(_tiny_eval(tmp_path), tpu.devices, 1))
-    cudnn = compile_for(gpu, build(_tiny_eval(tmp_path), gpu.devices, 1))
-    assert splash.attention == cudnn.attention == "default" and not caplog.records
+    assert splash.attention == "default" and not caplog.records
     assert splash.fused_calls == ("splash_mha_fwd_segmented_no_residuals",)  # the forward kernel alone
-    assert any("fmha" in call for call in cudnn.fused_calls)
     refused = compile_for(gpu, build(_tiny_eval(tmp_path, compute_dtype="float32"), gpu.devices, 1))
     assert refused.fused_calls == ()
     assert [record.getMessage().split(",")[0] for record in caplog.records] == [
@@ -232,9 +231,9 @@ def test_targets_are_refused_by_name():
 @pytest.mark.slow
 @needs_gpu
 def test_command_prints_the_table_and_writes_json(tmp_path):
-    """The command end to end: eval's forward for the tiny model on one H100, its row on stdout and in the JSON,
-    its FLOPs those of the same program with XLA's attention (cuDNN's custom calls count none); a bad target is one
-    line and exit status 2."""
+    """The command end to end: eval's forward for the tiny model on one H100, cuDNN's attention where it is unset
+    (no warning), its row on stdout and in the JSON, its FLOPs those of the same program with XLA's attention
+    (cuDNN's custom calls count none). A bad target: test_wheel.py."""
     (tmp_path / CONFIG_FILE).write_text(config_to_json(tiny_unipr3d()) + "\n")
     out = tmp_path / "plan.json"
     command = [sys.executable, "-m", "unipr3d_jax.plan", "--config", "eval", f"--config.checkpoint={tmp_path}",
@@ -244,7 +243,7 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     row = next(line for line in run.stdout.splitlines() if line.startswith("eval eval_forward"))
     assert row.startswith("eval eval_forward | h100:1 | 3 | bfloat16 | default [__cudnn$fmhaSoftmax] |")  # unset
-    assert "| yes |" in row
+    assert "| yes |" in row and "XLA's attention instead of" not in run.stderr
     result = json.loads(out.read_text())
     verdict, = result["verdicts"]
     assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6
@@ -252,5 +251,3 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     with_xla = build(_tiny_eval(tmp_path, sequence_length=2, image_size=(56, 70), attention_implementation="xla"),
                      resolve("h100:1").devices, 3)
     assert verdict["flops"] == compiled_module.program_flops(with_xla.function.lower(*with_xla.args)) > 0
-    bad = subprocess.run(command + ["--target", "v9:1"], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "unknown chip 'v9'" in bad.stderr.strip().splitlines()[-1]

@@ -63,6 +63,9 @@ def test_training_recipes_run_by_name(installed, recipe):
     finished = _run(installed, "unipr3d-train", "--config", recipe, "--config.data.root=/nonexistent")
     assert finished.returncode == 2 and "config.data.root: /nonexistent is not a directory" in finished.stderr, \
         finished.stderr[-2000:]
+
+
+def test_an_unknown_recipe_is_refused(installed):
     unknown = _run(installed, "unipr3d-train", "--config", "seq6")
     assert unknown.returncode == 2 and "seq6: no such config file, nor one of the packaged recipes" in unknown.stderr
 
@@ -71,7 +74,7 @@ def test_planner_reads_its_packaged_target_facts(installed):
     finished = _run(installed, "unipr3d-plan", "--config", "eval", "--target", "tpu9:1")
     assert finished.returncode == 2, finished.stderr[-2000:]
     assert "unknown chip 'tpu9'; known: ['v5e:<topology>', 'v5p:<topology>', 'v6e:<topology>', 'h100:<count>', " \
-           "'a100-80:<count>', 'rtx4090:<count>']" in finished.stderr
+           "'a100-80:<count>', 'rtx4090:<count>']" in finished.stderr.strip().splitlines()[-1]  # one line, exit 2
 
 
 def test_eval_uses_its_packaged_defaults_on_precomputed_descriptors(installed):
