@@ -1,13 +1,13 @@
-"""eval.py run again in a finished workdir after its inputs, model, projection or stores changed: each change is
-refused in one line naming what changed (never the old numbers with exit 0), and once everything is as it was the
-rerun resumes every item and gives the first run's results."""
+"""An evaluation run again in a finished workdir after its inputs, model, projection or stores changed: each change
+is refused in one line naming what changed (never the old numbers), and once everything is as it was the rerun
+resumes every item and gives the first run's results. The runs are eval.py's `run` in this process (eval.py prints
+a refusal as "error: " and its message and exits with 2: test_reliability.py); a process each took 4 to 8 s here,
+most of it starting up."""
 
 import dataclasses
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from jax_processes import jax_process_env
+from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import write_msls
+from unipr3d_jax.eval_command import check_config, run
 from unipr3d_jax.retrieval.projection import fit_projection, moments_of, save_projection
 
 pytestmark = pytest.mark.slow
@@ -47,18 +48,24 @@ def world(tmp_path_factory, fixtures_dir):
     return root
 
 
-def _run(world: Path, data: str = "data") -> subprocess.CompletedProcess:
-    command = [sys.executable, str(REPO / "eval.py"), "--config", f"{REPO / 'configs' / 'eval.py'}:{NAME}",
-               f"--config.checkpoint={world / 'model'}", f"--config.data_root={world / data}",
-               f"--config.workdir={world / 'runs'}", f"--config.image_size={SIZE}", "--config.batch_size=4",
-               "--config.top_k=6", "--config.ks=(1, 5)", f"--config.projection.file={world / 'projection.safetensors'}"]
-    return subprocess.run(command, env=jax_process_env(), capture_output=True, text=True, timeout=600)
+def _run(world: Path, data: str = "data") -> dict:
+    """eval.py's results for this world, as `eval.py --config configs/eval.py:msls_val_seq --config.checkpoint=...`
+    gives them."""
+    config = load_config_file(f"{REPO / 'configs' / 'eval.py'}:{NAME}")
+    config.checkpoint, config.data_root, config.workdir = str(world / "model"), str(world / data), str(world / "runs")
+    config.image_size, config.batch_size, config.top_k, config.ks = SIZE, 4, 6, (1, 5)
+    config.projection.file = str(world / "projection.safetensors")
+    check_config(config)
+    return run(config)[NAME]
 
 
 def _refused(world: Path, data: str = "data") -> str:
-    finished = _run(world, data)
-    assert finished.returncode == 2, finished.stderr[-3000:]
-    return finished.stderr.strip().splitlines()[-1]
+    """The line eval.py prints for the refusal (eval_command.main)."""
+    with pytest.raises((ValueError, OSError)) as refusal:
+        _run(world, data)
+    line = f"error: {refusal.value}"
+    assert "\n" not in line
+    return line
 
 
 def _changed(world: Path, names: str, store: str = "database") -> str:
@@ -80,9 +87,8 @@ class _Kept:
 
 
 def test_a_rerun_after_any_change_is_refused_naming_it_and_resumes_once_all_is_back(world, fixtures_dir):
-    first = _run(world)
-    assert first.returncode == 0, first.stderr[-3000:]
-    expected = json.loads((world / "runs" / "results.json").read_text())[NAME]
+    expected = _run(world)
+    assert json.loads((world / "runs" / "results.json").read_text())[NAME] == expected
     assert expected["descriptor_dim"] == 8 and expected["resumed_items"] == 0
 
     folder = world / "data" / "msls" / "train_val" / "cph" / "database"
@@ -143,9 +149,7 @@ def test_a_rerun_after_any_change_is_refused_naming_it_and_resumes_once_all_is_b
     assert _refused(world).startswith(f"error: {record}: not a readable progress record (JSONDecodeError: ")
     kept.restore()
 
-    again = _run(world)
-    assert again.returncode == 0, again.stderr[-3000:]
-    got = json.loads((world / "runs" / "results.json").read_text())[NAME]
+    got = _run(world)
     assert got["described_items"] == 0 and got["resumed_items"] == expected["num_database"] + expected["num_queries"]
     assert {k: v for k, v in got.items() if k.startswith("R@")} == {
         k: v for k, v in expected.items() if k.startswith("R@")}
