@@ -12,8 +12,10 @@ import pytest
 from ml_collections import ConfigDict
 from safetensors.numpy import load_file, save_file
 
+from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.salad_lists import nordland
+from unipr3d_jax.eval_command import check_config
 from unipr3d_jax.training.settings import ConfigError
 from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
 
@@ -50,15 +52,14 @@ def test_non_finite_descriptors_are_refused_naming_the_rows(tmp_path):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("override, named", [("--config.store_dtype=int8", "config.store_dtype"),
-                                             ("--config.ks=(0, 5)", "config.ks"),
-                                             ("--config.top_k=-1", "config.top_k"),
-                                             ("--config.batch_size=0", "config.batch_size")])
-def test_eval_settings_are_checked_before_anything_runs(tmp_path, override, named):
-    result = _eval(tmp_path, f"--config.descriptors={_nordland_descriptors(tmp_path)}", override)
-    assert result.returncode == 2 and "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines()[-1].startswith(f"error: {named}: ")
+@pytest.mark.parametrize("key, value", [("store_dtype", "int8"), ("ks", (0, 5)), ("top_k", -1), ("batch_size", 0)])
+def test_eval_settings_are_checked_before_anything_runs(key, value):
+    """eval.py's first check, on the settings alone (its one error line: test_unknown_or_malformed_settings_...)."""
+    config = load_config_file(f"{REPO / 'configs/eval.py'}:nordland")
+    config[key] = value
+    with pytest.raises(ValueError) as refusal:
+        check_config(config)
+    assert str(refusal.value).startswith(f"config.{key}: ") and ";" not in str(refusal.value)
 
 
 @pytest.mark.parametrize("alpha", ["nan", "-1", "inf"])
