@@ -30,12 +30,13 @@ FIXTURES = Path(__file__).parent / "fixtures"
 
 
 # The Makefile runs the suite on 2 workers a file at a time (--dist loadfile --no-loadscope-reorder, so in this
-# order): the files that take a minute or more go first, longest first (their times on 2026-12-21), and the short
-# ones fill in around them instead of one worker finishing its last long file alone.
+# order): the files that take about a minute or more go first, longest first (their times on 2026-12-21, 2 workers),
+# and the short ones fill in around them instead of one worker finishing its last long file alone.
 LONGEST_FIRST = ("test_training.py", "test_plan.py", "test_demo.py", "test_place_index.py",
-                 "test_multiprocess_place_index.py", "test_export.py", "test_eval.py", "test_multiprocess_training.py",
-                 "test_multiprocess_eval.py", "test_notebooks.py", "test_eval_resume.py", "test_precision_and_remat.py",
-                 "test_unipr3d_properties.py", "test_resume_identity.py")
+                 "test_multiprocess_training.py", "test_notebooks.py", "test_multiprocess_place_index.py",
+                 "test_export.py", "test_reliability.py", "test_unipr3d_parity.py", "test_unipr3d_properties.py",
+                 "test_precision_and_remat.py", "test_train_step.py", "test_eval.py", "test_unipr3d_import.py",
+                 "test_inference.py", "test_wheel.py", "test_eval_resume.py", "test_multiprocess_eval.py")
 
 
 def pytest_collection_modifyitems(items):
