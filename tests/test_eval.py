@@ -135,13 +135,17 @@ def test_eval_with_a_pca_projection_and_an_ivf_pq_index(tmp_path, fixtures_dir):
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(checkpoint), "--dino-num-heads", "4"]) == 0
     write_vg(tmp_path / "data" / "tokyo247", database=40, queries=6, spacing=8.0, size_hw=size)
     out = tmp_path / "out"
-    command = [sys.executable, "eval.py", "--config", "configs/eval.py:tokyo247", f"--config.checkpoint={checkpoint}",
-               f"--config.data_root={tmp_path / 'data'}", f"--config.workdir={out}", f"--config.image_size={size}",
-               "--config.batch_size=8", "--config.top_k=10", "--config.projection.dim=16",
-               "--config.projection.whiten=True", "--config.index.kind=ivf_pq", "--config.index.nlist=4",
-               "--config.index.pq_m=4", "--config.index.pq_bits=4", "--config.index.nprobe=4"]
-    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
-    assert finished.returncode == 0, finished.stderr[-3000:]
+
+    def tokyo_config(workdir):
+        config = eval_config("tokyo247")
+        config.checkpoint, config.data_root, config.workdir = str(checkpoint), str(tmp_path / "data"), str(workdir)
+        config.image_size, config.batch_size, config.top_k = size, 8, 10
+        return config
+
+    config = tokyo_config(out)
+    config.projection.update(dim=16, whiten=True)
+    config.index.update(kind="ivf_pq", nlist=4, pq_m=4, pq_bits=4, nprobe=4)
+    run(config)
     stored = json.loads((out / "results.json").read_text())["tokyo247"]
     assert (stored["full_dim"], stored["descriptor_dim"], stored["search_backend"]) == (352, 16, "ivf_pq")
     assert stored["projection_whitened"] and stored["projection_samples"] == 40
@@ -169,11 +173,9 @@ def test_eval_with_a_pca_projection_and_an_ivf_pq_index(tmp_path, fixtures_dir):
 
     # The fitted projection applied as descriptors come out: the stores hold 16 values a row; exact search.
     compact = tmp_path / "compact"
-    command = [c for c in command if not c.startswith(("--config.projection", "--config.index", "--config.workdir"))]
-    finished = subprocess.run(command + [f"--config.workdir={compact}",
-                                         f"--config.projection.file={out / 'tokyo247_projection.safetensors'}"],
-                              cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
-    assert finished.returncode == 0, finished.stderr[-3000:]
+    config = tokyo_config(compact)
+    config.projection.file = str(out / "tokyo247_projection.safetensors")
+    run(config)
     stored = json.loads((compact / "results.json").read_text())["tokyo247"]
     assert (stored["descriptor_dim"], stored["search_backend"]) == (16, "faiss")
     database = np.load(compact / "tokyo247_database.npy")
