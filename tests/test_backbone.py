@@ -118,3 +118,20 @@ def test_random_init_matches_config_and_converter_tree():
     out = jax.jit(model.apply)(variables, _images(1, 2))
     assert out["layers"].shape == (1, 1, 2, 5 + 6, 128)
     assert np.isfinite(out["layers"]).all()
+
+
+def test_variable_shapes_are_those_of_the_initialised_variables_in_either_layout():
+    """variable_shapes traces the scanned layout and splits it: the shapes of both layouts, of the backbone and of
+    the whole model with its LoRA collection, are those that init gives (traced in the layout asked for)."""
+    from flax import traverse_util
+
+    from unipr3d_jax.config import tiny_unipr3d
+    from unipr3d_jax.model import init_unipr3d, variable_shapes
+
+    for scan_layers in (False, True):
+        backbone = preset("tiny", depth=3, scan_layers=scan_layers)
+        model = tiny_unipr3d(depth=3, scan_layers=scan_layers)
+        for config, init in ((backbone, init_backbone), (model, init_unipr3d)):
+            variables = jax.eval_shape(lambda key: init(config, key)[1], jax.random.key(0))
+            expected = {p: tuple(a.shape) for p, a in traverse_util.flatten_dict(variables).items()}
+            assert variable_shapes(config) == expected, (type(config).__name__, scan_layers)

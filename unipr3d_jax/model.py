@@ -86,13 +86,21 @@ def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
 
 def variable_shapes(config: BackboneConfig | UniPR3DConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
     """Every variable leaf's path (collection first) and shape for this config of the whole model or of a backbone
-    alone, without allocating anything."""
-    if isinstance(config, UniPR3DConfig):
-        abstract = jax.eval_shape(lambda key: init_unipr3d(config, key)[1], jax.random.key(0))
-    else:
-        p = config.patch_size
-        images = jax.ShapeDtypeStruct((1, 2, p, p, 3), jnp.float32)
-        abstract = jax.eval_shape(VGGTBackbone(config).init, jax.random.key(0), images)
+    alone, without allocating anything. The aggregator is traced in its scanned layout, one layer pair instead of
+    every one (the full model: 1.2 s instead of 3 s here), and split into blocks for the per-block one."""
+    from unipr3d_jax.weights.layer_stacking import unstack_layers  # the weights package imports this module
+
+    scanned = config.replace(scan_layers=True)
+    per_block = not (config.backbone if isinstance(config, UniPR3DConfig) else config).scan_layers
+
+    def variables(key):
+        if isinstance(config, UniPR3DConfig):
+            tree = init_unipr3d(scanned, key)[1]
+        else:
+            tree = VGGTBackbone(scanned).init(key, jnp.zeros((1, 2, config.patch_size, config.patch_size, 3)))
+        return unstack_layers(tree) if per_block else tree
+
+    abstract = jax.eval_shape(variables, jax.random.key(0))
     return {path: tuple(leaf.shape) for path, leaf in traverse_util.flatten_dict(abstract).items()}
 
 
