@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import threading
+import time
 
 import jax
 import numpy as np
@@ -10,6 +12,7 @@ from flax import traverse_util
 from numerics import FLOAT32_ATOL
 
 from unipr3d_jax import load_unipr3d
+from unipr3d_jax.weights import model_dir
 from unipr3d_jax.weights.model_dir import (
     CONFIG_FILE,
     FORMAT_VERSION,
@@ -41,6 +44,40 @@ def test_written_directories_carry_the_version_and_round_trip(tmp_path, fixtures
     assert model.config == config
     for path, value in traverse_util.flatten_dict(variables).items():
         np.testing.assert_array_equal(traverse_util.flatten_dict(loaded)[path], value, err_msg="/".join(path))
+
+
+class _FailingWithAWriteInFlight:
+    """A checkpointer whose save fails while one of its writes is still on its way: it lands, parent folders and
+    all, just after the failed write's staging folder was first removed (TensorStore's file writes create their
+    folders)."""
+
+    def save(self, directory, variables):
+        staging = directory.parent
+
+        def late_write():
+            while staging.exists():
+                time.sleep(0.001)
+            (directory / "ocdbt.process_0" / "d").mkdir(parents=True)
+            (directory / "ocdbt.process_0" / "d" / "late").write_bytes(b"late")
+
+        self.writer = threading.Thread(target=late_write)
+        self.writer.start()
+        raise ValueError("RESOURCE_EXHAUSTED: no space left on the device")
+
+    def wait_until_finished(self):
+        pass
+
+
+def test_a_failed_write_leaves_nothing_behind_also_of_writes_that_land_after_it_failed(tmp_path, fixtures_dir,
+                                                                                       monkeypatch):
+    model, variables = load_unipr3d(fixtures_dir / "model_dir_v0" / "unipr3d_tiny")
+    checkpointer = _FailingWithAWriteInFlight()
+    monkeypatch.setattr(model_dir, "this_process_checkpointer", lambda: checkpointer)
+    with pytest.raises(OSError, match=r"model: not written \(RESOURCE_EXHAUSTED: no space left on the device\); "
+                                      "nothing of it was left behind"):
+        write_model_dir(tmp_path / "model", model.config, variables, {})
+    checkpointer.writer.join()
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*")] == []
 
 
 def test_a_newer_version_is_refused_naming_the_file(tmp_path, fixtures_dir):

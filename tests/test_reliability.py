@@ -350,4 +350,5 @@ def test_a_full_disk_is_one_error_line_and_leaves_nothing(tmp_path, fixtures_dir
     assert finished.returncode == 1
     errors = [line for line in finished.stderr.strip().splitlines() if not line.startswith("load_unipr3d(")]
     assert len(errors) == 1 and errors[0].startswith(f"error: {out}: not written ("), finished.stderr[-3000:]
-    assert list(tmp_path.iterdir()) == []
+    assert errors[0].endswith("; nothing of it was left behind")
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*")] == []

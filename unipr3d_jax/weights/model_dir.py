@@ -23,7 +23,7 @@ from flax import traverse_util
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
-from unipr3d_jax.staging import staging_path
+from unipr3d_jax.staging import remove_staging, staging_path
 from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
 FORMAT_VERSION = 1
@@ -80,9 +80,9 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
     dst.parent.mkdir(parents=True, exist_ok=True)
     staging = staging_path(dst)
     staging.mkdir()
+    quiet_orbax_failures()
+    checkpointer = this_process_checkpointer()
     try:
-        quiet_orbax_failures()
-        checkpointer = this_process_checkpointer()
         checkpointer.save(staging / VARIABLES_DIR, variables)
         checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
@@ -91,10 +91,22 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
             dst.rmdir()
         os.replace(staging, dst)
     except (OSError, ValueError) as error:  # Orbax reports a full or read-only disk as ValueError("RESOURCE_...")
-        raise OSError(f"{dst}: not written ({first_line(error)}); nothing of it was left behind") from error
+        raise OSError(f"{dst}: not written ({first_line(error)}); {_discard(staging, checkpointer)}") from error
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return dst
+
+
+def _discard(staging: Path, checkpointer) -> str:
+    """Removes a failed write's staging folder once the checkpointer's writes have ended; what became of it."""
+    try:
+        # A wait that raised did not wait for Orbax's metadata writes, which may still add files to the folder.
+        checkpointer.wait_until_finished()
+    except (OSError, ValueError):  # those writes failing too: the first failure is the one reported
+        pass
+    if remove_staging(staging):
+        return "nothing of it was left behind"
+    return f"its partial copy {staging} could not be removed"
 
 
 class _FailuresOrbaxRaises(logging.Filter):
