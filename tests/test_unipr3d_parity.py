@@ -111,7 +111,7 @@ def test_stored_base_alone(io, fixtures_dir, loaded, capsys):
 def test_last_aggregator_layer(io, loaded, case):
     model, variables = loaded
     sub = {collection: tree["aggregator"] for collection, tree in variables.items()}
-    out = VGGTBackbone(model.config.backbone).apply(sub, images(io, case))
+    out = jax.jit(VGGTBackbone(model.config.backbone).apply)(sub, images(io, case))
     np.testing.assert_allclose(out["layers"][-1], io[f"{case}.aggregated_tokens_last"], atol=BOUND, rtol=0)
     np.testing.assert_allclose(out["dino_patches"].reshape(io[f"{case}.dino_patch_tokens"].shape),
                                io[f"{case}.dino_patch_tokens"], atol=BOUND, rtol=0)
@@ -128,7 +128,7 @@ def test_each_head_on_the_reference_tokens(io, loaded, case, head):
         parts = [io[f"{case}.dino_cls_token"][:, None], io[f"{case}.dino_reg_tokens"], io[f"{case}.dino_patch_tokens"]]
         tokens = np.concatenate(parts, axis=1).reshape(batch, frames, -1, parts[0].shape[-1])
     module = SaladHead(model.config.heads, patch_start_idx=5, use_first_token=head == "dino")
-    ours = module.apply({"params": variables["params"][f"{head}_salad_head"]}, tokens)
+    ours = jax.jit(module.apply)({"params": variables["params"][f"{head}_salad_head"]}, tokens)
     np.testing.assert_allclose(ours, io[f"{case}.{head}_descriptor"], atol=BOUND, rtol=0)
 
 
