@@ -34,7 +34,7 @@ def torch_to_flax(golden, prefix):
 
 def test_token_pooling(golden):
     pool = TokenPooling(hidden_dim=80, mid_dim=24, post_hidden_dim=40, out_dim=32)
-    out = pool.apply(torch_to_flax(golden, "tokenpool.param."), golden["tokenpool.input"])
+    out = jax.jit(pool.apply)(torch_to_flax(golden, "tokenpool.param."), golden["tokenpool.input"])
     np.testing.assert_allclose(out, golden["tokenpool.output"], atol=BOUND, rtol=0)
     assert np.allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-6)
 
@@ -43,7 +43,7 @@ def test_dino_head_with_gradient(golden):
     head = SaladHead(SIZES, use_first_token=True)
     variables = torch_to_flax(golden, "headA.param.")
     tokens = golden["headA.input_tokens"]
-    out = head.apply(variables, tokens)
+    out = jax.jit(head.apply)(variables, tokens)
     np.testing.assert_allclose(out, golden["headA.output"], atol=BOUND, rtol=0)
     grad = jax.jit(jax.grad(lambda t: (head.apply(variables, t) * golden["headA.grad_weights"]).sum()))(tokens)
     np.testing.assert_allclose(grad, golden["headA.grad_input_tokens"], atol=BOUND, rtol=0)
@@ -53,7 +53,7 @@ def test_dino_head_with_gradient(golden):
 
 def test_geo_head(golden):
     head = SaladHead(SIZES, use_first_token=False)
-    out = head.apply(torch_to_flax(golden, "headB.param."), golden["headB.input_tokens"])
+    out = jax.jit(head.apply)(torch_to_flax(golden, "headB.param."), golden["headB.input_tokens"])
     np.testing.assert_allclose(out, golden["headB.output"], atol=BOUND, rtol=0)
 
 
@@ -62,10 +62,12 @@ def test_dino_head_ignores_frame_order_and_geo_head_ignores_first_token(golden):
     head = SaladHead(SIZES, use_first_token=True)
     variables = torch_to_flax(golden, "headA.param.")
     permuted = tokens[:, [2, 0, 1]]
-    np.testing.assert_allclose(head.apply(variables, permuted), head.apply(variables, tokens), atol=1e-5)
+    dino = jax.jit(head.apply)
+    np.testing.assert_allclose(dino(variables, permuted), dino(variables, tokens), atol=1e-5)
     geo = SaladHead(SIZES, use_first_token=False)
     geo_vars = torch_to_flax(golden, "headB.param.")
     geo_tokens = golden["headB.input_tokens"].copy()
-    before = geo.apply(geo_vars, geo_tokens)
+    geo_apply = jax.jit(geo.apply)
+    before = geo_apply(geo_vars, geo_tokens)
     geo_tokens[:, :, 0] += 100.0  # the camera token is discarded
-    np.testing.assert_array_equal(geo.apply(geo_vars, geo_tokens), before)
+    np.testing.assert_array_equal(geo_apply(geo_vars, geo_tokens), before)

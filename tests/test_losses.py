@@ -28,7 +28,8 @@ def salad(fixtures_dir):
 
 def test_semi_hard_triplet_matches_reference(unipr3d):
     descriptors = jnp.asarray(unipr3d["mf.descriptors"])
-    (loss, details), grad = jax.value_and_grad(semi_hard_triplet_loss, has_aux=True)(descriptors, 2, 0.1)
+    (loss, details), grad = jax.jit(jax.value_and_grad(lambda d: semi_hard_triplet_loss(d, 2, 0.1), has_aux=True))(
+        descriptors)
     np.testing.assert_allclose(loss, unipr3d["mf.online_semi_hard.loss"][0], atol=TOL)
     np.testing.assert_allclose(details["per_query"], unipr3d["mf.online_semi_hard.per_query_loss"], atol=TOL)
     np.testing.assert_allclose(details["dist_pos"], unipr3d["mf.online_semi_hard.dist_pos"], atol=TOL)
@@ -47,7 +48,7 @@ def test_semi_hard_triplet_rejects_a_batch_without_negatives():
 def test_identical_query_and_positive_give_finite_gradients():
     x = jax.random.normal(jax.random.key(0), (1, 5, 8))
     x = x.at[:, 1].set(x[:, 0]).at[:, 2].set(x[:, 0])
-    grad = jax.grad(lambda d: semi_hard_triplet_loss(d)[0])(x)
+    grad = jax.jit(jax.grad(lambda d: semi_hard_triplet_loss(d)[0]))(x)
     assert np.isfinite(np.asarray(grad)).all()
 
 
@@ -69,7 +70,7 @@ def test_multi_similarity_loss_matches_pytorch_metric_learning(unipr3d, salad):
              (salad["ms.embeddings"], salad["ms.labels"], "ms", salad),
              (salad["ms.embeddings_scaled"], salad["ms.labels"], "ms_scaled", salad)]
     for embeddings, labels, name, data in cases:
-        loss_and_grad = jax.value_and_grad(lambda e: mined_multi_similarity_loss(e, jnp.asarray(labels))[0])
+        loss_and_grad = jax.jit(jax.value_and_grad(lambda e: mined_multi_similarity_loss(e, jnp.asarray(labels))[0]))
         loss, grad = loss_and_grad(jnp.asarray(embeddings))
         reference_loss = data[name + ".loss"] if name.startswith("sf") else data[
             "ms.loss" + name.removeprefix("ms")]

@@ -120,7 +120,7 @@ def test_dropout_needs_an_rng_and_training_gradients_are_finite(model_and_variab
 def test_heads_stay_finite_for_extreme_tokens(scale):
     head = SaladHead(HEADS, patch_start_idx=5, use_first_token=True)
     tokens = jax.random.normal(jax.random.key(9), (2, 2, 5 + 12, 24)) * scale
-    variables = head.init(jax.random.key(10), tokens)
+    variables = jax.jit(head.init)(jax.random.key(10), tokens)
     out, grad = jax.jit(jax.value_and_grad(lambda t: head.apply(variables, t).sum()))(tokens)
     assert np.isfinite(out) and np.isfinite(grad).all()
 
