@@ -119,6 +119,7 @@ def _stuck_at_three(i):
 
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_a_read_that_never_returns_is_an_error_naming_the_setting_and_the_workers(workers):
+    others = {c.pid for c in multiprocessing.active_children()}
     iterator = to_iterator(grain.MapDataset.range(60).map(_stuck_at_three), workers=workers, stall_timeout=60,
                            setting="config.data.stall_timeout")
     assert [int(next(iterator)["i"]) for _ in range(3)] == [0, 1, 2]  # the workers' start-up takes seconds here
@@ -130,6 +131,9 @@ def test_a_read_that_never_returns_is_an_error_naming_the_setting_and_the_worker
             next(iterator)
     finally:
         _RELEASE.set()
+        for worker in (c for c in multiprocessing.active_children() if c.pid not in others):
+            worker.kill()  # stuck in the read for good; it would outlive the test run
+            worker.join()
     assert iterator.get_state() is not None  # still the grain iterator underneath
 
 
