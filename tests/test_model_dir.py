@@ -48,8 +48,7 @@ def test_written_directories_carry_the_version_and_round_trip(tmp_path, fixtures
 
 class _FailingWithAWriteInFlight:
     """A checkpointer whose save fails while one of its writes is still on its way: it lands, parent folders and
-    all, just after the failed write's staging folder was first removed (TensorStore's file writes create their
-    folders)."""
+    all, just after the failed write's staging folder was first removed."""
 
     def save(self, directory, variables):
         staging = directory.parent
