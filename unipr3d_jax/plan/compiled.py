@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import re
 import time
+from fractions import Fraction
 
 import jax
-import numpy as np
 
 from unipr3d_jax.plan.programs import Program, build, is_training_config
 from unipr3d_jax.plan.targets import Target
@@ -120,8 +121,8 @@ def fused_calls(hlo_text: str) -> tuple[str, ...]:
 def find_batch(config, target: Target, start: int, on_verdict=None,
                known: tuple[Verdict, ...] = ()) -> tuple[int | None, list[Verdict]]:
     """The largest batch (a multiple of the data axis) whose program fits, by compiling; `known` verdicts are not
-    compiled again. Memory grows about linearly with the batch, so each next batch tried is where the line through
-    the two nearest measured ones meets the usable memory (a doubling or halving until two are measured, the middle
+    compiled again. Memory grows about linearly with the batch, so each next batch tried is where the least-squares
+    line through the measured ones meets the usable memory (a doubling or halving until two are measured, the middle
     of the bracket where the line says nothing), kept strictly inside the bracket of the largest batch that fits
     and the smallest that does not: a few compiles when memory is linear, a bisection's count at worst.
     (The largest, or None if even the smallest batch does not fit; the verdicts.)"""
@@ -149,14 +150,24 @@ def _next_batch(verdicts: dict, low: int | None, high: int | None, step: int, us
     """The batch to compile next inside the bracket (low, high): the linear estimate, else double, halve or split."""
     lowest, highest = (low or 0) + step, (high - step if high is not None else MAX_BATCH // step * step)
     measured = [(b, v.total_bytes) for b, v in verdicts.items() if v.total_bytes is not None]
-    guess = None
-    if len(measured) >= 2:
-        slope, intercept = np.polyfit(*zip(*measured), 1)
-        if slope > 0:
-            guess = int((usable - intercept) / slope)
+    guess = _line_meets(measured, usable) if len(measured) >= 2 else None
     if guess is None:
         guess = low * 2 if high is None else (high // 2 if low is None else (low + high) // 2)
     return min(max(guess // step * step, lowest), highest)
+
+
+def _line_meets(measured: list[tuple[int, int]], usable: int) -> int | None:
+    """The whole batch at which the least-squares line through the (batch, bytes) points reaches `usable` bytes, or
+    None where the line does not rise. In exact arithmetic: a float fit of points on an exact line puts the crossing
+    a rounding either side of a whole batch, depending on the CPU."""
+    n = len(measured)
+    sum_b, sum_y = sum(b for b, _ in measured), sum(y for _, y in measured)
+    sum_bb, sum_by = sum(b * b for b, _ in measured), sum(b * y for b, y in measured)
+    slope = Fraction(n * sum_by - sum_b * sum_y, n * sum_bb - sum_b * sum_b)  # the batches differ: never 0 / 0
+    if slope <= 0:
+        return None
+    intercept = (sum_y - slope * sum_b) / n
+    return math.floor((usable - intercept) / slope)
 
 
 def _batch_step(config, target: Target) -> int:
