@@ -1,9 +1,26 @@
 """UniPR-3D in JAX/Flax: VGGT backbone, converters and place-recognition descriptors."""
 
-from unipr3d_jax.backbone import VGGTBackbone, init_backbone
-from unipr3d_jax.config import BackboneConfig, HeadConfig, UniPR3DConfig, preset, tiny_unipr3d
-from unipr3d_jax.model import UniPR3D, init_unipr3d, merge_lora
-from unipr3d_jax.weights import load_backbone, load_unipr3d
+import importlib
 
-__all__ = ["BackboneConfig", "HeadConfig", "UniPR3D", "UniPR3DConfig", "VGGTBackbone", "init_backbone",
-           "init_unipr3d", "load_backbone", "load_unipr3d", "merge_lora", "preset", "tiny_unipr3d"]
+# Each public name and the module it lives in, imported on first use: a process that needs one part of the package
+# (the input pipeline's worker processes, a command refusing its arguments) does not import Flax and the model.
+_HOMES = {
+    "BackboneConfig": "unipr3d_jax.config", "HeadConfig": "unipr3d_jax.config",
+    "UniPR3DConfig": "unipr3d_jax.config", "preset": "unipr3d_jax.config", "tiny_unipr3d": "unipr3d_jax.config",
+    "VGGTBackbone": "unipr3d_jax.backbone", "init_backbone": "unipr3d_jax.backbone",
+    "UniPR3D": "unipr3d_jax.model", "init_unipr3d": "unipr3d_jax.model", "merge_lora": "unipr3d_jax.model",
+    "load_backbone": "unipr3d_jax.weights", "load_unipr3d": "unipr3d_jax.weights",
+}
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module 'unipr3d_jax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOMES[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
