@@ -3,7 +3,7 @@
 import importlib
 
 # Each public name and the module it lives in, imported on first use: a process that needs one part of the package
-# (the input pipeline's worker processes, a command refusing its arguments) does not import Flax and the model.
+# (the input pipeline's worker processes) does not import Flax and the model.
 _HOMES = {
     "BackboneConfig": "unipr3d_jax.config", "HeadConfig": "unipr3d_jax.config",
     "UniPR3DConfig": "unipr3d_jax.config", "preset": "unipr3d_jax.config", "tiny_unipr3d": "unipr3d_jax.config",
