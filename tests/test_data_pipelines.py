@@ -1,11 +1,13 @@
 """Grain pipelines: process shards, GSV-Cities place batches, MSLS training tuples, exact resumption."""
 
+import dataclasses
 import multiprocessing
 import os
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import grain
 import numpy as np
@@ -96,28 +98,35 @@ def test_the_input_pipeline_imports_neither_flax_nor_the_model():
     assert loaded.returncode == 0 and loaded.stdout.strip() == "[]", loaded.stdout[-2000:] + loaded.stderr[-2000:]
 
 
-def _resident_bytes(pids: list[int]) -> int:
-    return sum(int(open(f"/proc/{pid}/statm").read().split()[1]) for pid in pids) * os.sysconf("SC_PAGE_SIZE")
+@dataclasses.dataclass(frozen=True)
+class _CountReads:
+    """Appends a byte to `path` for every element read, in whichever thread or worker process reads it."""
+
+    path: Path
+
+    def __call__(self, element):
+        with open(self.path, "ab") as marks:
+            marks.write(b".")
+        return element
 
 
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
-def test_a_consumer_that_stops_finds_no_more_than_the_read_ahead_in_memory_at_392x518(image_root, gsv, workers):
-    size, read_ahead = (392, 518), 2
-    dataset = gsv_batches(gsv, image_root, size, places_per_batch=4, seed=1, augment=False).repeat(60)
-    others = {child.pid for child in multiprocessing.active_children()}  # left by earlier tests in this process
-    iterator = to_iterator(dataset, workers=workers, read_ahead=read_ahead)
+def test_a_consumer_that_stops_finds_no_more_than_the_read_ahead_read_at_392x518(image_root, gsv, workers,
+                                                                                   tmp_path):
+    """Counts the batches read, not the bytes resident: those also hold what the allocator keeps and what a worker
+    loads on its first batches (a batch or two more here on a busy hour, and a bound on them missed 16 batches of
+    read-ahead where 2 were asked for). grain's own read-ahead (500 elements by 16 threads) reads all 60 batches."""
+    size, read_ahead, reads = (392, 518), 2, tmp_path / "reads"
+    batches = gsv_batches(gsv, image_root, size, places_per_batch=4, seed=1, augment=False).repeat(60)
+    iterator = to_iterator(batches.map(_CountReads(reads)), workers=workers, read_ahead=read_ahead)
     first = next(iterator)["images"]
     assert first.dtype == np.uint8 and first.shape == (4, 4, 1, *size, 3)  # 9.7 MB a batch; float32 would be 39
-    processes = [os.getpid()] + [c.pid for c in multiprocessing.active_children() if c.pid not in others]
-    assert len(processes) == 1 + workers
-    held = _resident_bytes(processes)
-    time.sleep(6)  # the consumer stops: the readers fill their read-ahead and wait (grain's own default: 500)
-    grown = _resident_bytes(processes) - held
-    # Each reader: its read-ahead and one ready; with worker processes, the consumer's process receives one more from
-    # each (88.3 MiB grew here beside a busy test worker, against 88.0 for the reader's share and its slack).
-    bound = max(workers, 1) * (read_ahead + 1 + (workers > 0)) * first.nbytes
-    assert grown < bound + 2 ** 25, f"{grown / 2 ** 20:.0f} MiB more while the consumer waited"
+    time.sleep(6)  # the consumer stops: the readers fill their read-ahead and wait
+    # Read beyond the batch taken: the read-ahead; with workers, in each worker's lane (4 more: see to_iterator).
+    held = read_ahead if workers == 0 else workers * (read_ahead + 4)  # 2 or 12 batches of 9.7 MB
+    assert 1 < reads.stat().st_size <= 1 + held
     assert next(iterator)["images"].shape == first.shape
+    iterator.close()
 
 
 _RELEASE = threading.Event()  # set by the test; in a worker process it stays unset and the read never returns

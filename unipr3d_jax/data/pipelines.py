@@ -196,10 +196,11 @@ class InputStalled(RuntimeError):
 def to_iterator(dataset: grain.MapDataset | grain.IterDataset, workers: int = 0,
                 read_ahead: int = DEFAULT_READ_AHEAD, stall_timeout: float = 0, setting: str = "config.stall_timeout"):
     """An iterator over the dataset with checkpointable state, decoding in `workers` processes if > 0. A map
-    dataset's elements are read at most `read_ahead` ahead of the consumer, by as many threads (in each worker
-    process, which holds one more ready); an iter dataset keeps the read-ahead it was made with. With
-    `stall_timeout` > 0 seconds, waiting longer than that for one batch raises `InputStalled` naming `setting` and
-    the workers' state, instead of waiting for ever."""
+    dataset's elements are read at most `read_ahead` ahead of the consumer, by as many threads, in each worker
+    process with workers, whose lane to the consumer holds 4 more (grain's mp_prefetch with a buffer of 1: one the
+    worker hands over, one in its queue, one buffered and one in hand in the consumer's thread for it). An iter
+    dataset keeps the read-ahead it was made with. With `stall_timeout` > 0 seconds, waiting longer than that for
+    one batch raises `InputStalled` naming `setting` and the workers' state, instead of waiting for ever."""
     if isinstance(dataset, grain.MapDataset):
         dataset = dataset.to_iter_dataset(read_options(read_ahead))
     if workers > 0:

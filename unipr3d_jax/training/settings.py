@@ -41,7 +41,7 @@ def base_config() -> ConfigDict:
         kind="msls", root="", cities=(), image_size=(392, 518), sequence_length=5, positive_radius=10.0,
         negative_radius=25.0, num_positives=2, num_negatives=8, queries_per_epoch=4000, images_per_place=4,
         augment=True, workers=0, on_bad_image="raise",
-        # batches read ahead of the step (in each worker process, with workers): the host's memory bound
+        # batches read ahead of the step (in each worker process, 4 more in its lane): the host's memory bound
         read_ahead=DEFAULT_READ_AHEAD,
         stall_timeout=600,  # seconds without a batch before the run stops naming the workers' state (0: wait)
         # "tfds": the images and tables from a TFDS build (python -m unipr3d_jax.data.build_tfds) in tfds_dir, its
