@@ -89,11 +89,11 @@ def test_resumed_iterator_sees_the_same_batches(image_root, gsv, workers):
 
 
 def test_the_input_pipeline_imports_neither_flax_nor_the_model():
-    """Each worker process imports the pipeline to read its transforms: without the model it starts about 0.5 s
-    sooner (2.0 s instead of 2.5 s here)."""
+    """Each worker process imports the pipeline to read its transforms: without the model (0.5 s) and SciPy's
+    KD-tree (0.4 s) it starts about 0.9 s sooner here."""
     loaded = subprocess.run([sys.executable, "-c", "import sys, unipr3d_jax.data.pipelines; "
-                             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('flax', 'optax') "
-                             "or m in ('unipr3d_jax.backbone', 'unipr3d_jax.model', 'unipr3d_jax.weights')))"],
+                             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('flax', 'optax') or m in "
+                             "('unipr3d_jax.backbone', 'unipr3d_jax.model', 'unipr3d_jax.weights', 'scipy.spatial')))"],
                             capture_output=True, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
     assert loaded.returncode == 0 and loaded.stdout.strip() == "[]", loaded.stdout[-2000:] + loaded.stderr[-2000:]
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def radius_positives(db_xy, query_xy, radius: float) -> list[np.ndarray]:
     """For each query the sorted database indices within `radius` (inclusive), by planar Euclidean distance."""
+    from scipy.spatial import cKDTree  # here: the input pipeline's worker processes import this module, not it
+
     db_xy, query_xy = np.asarray(db_xy, np.float64), np.asarray(query_xy, np.float64)
     if len(db_xy) == 0:
         return [np.zeros(0, np.int64) for _ in range(len(query_xy))]
