@@ -111,8 +111,7 @@ class _CountReads:
 
 
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
-def test_a_consumer_that_stops_finds_no_more_than_the_read_ahead_read_at_392x518(image_root, gsv, workers,
-                                                                                   tmp_path):
+def test_while_the_consumer_waits_no_more_than_the_read_ahead_is_read_at_392x518(image_root, gsv, workers, tmp_path):
     """Counts the batches read, not the bytes resident: those also hold what the allocator keeps and what a worker
     loads on its first batches (a batch or two more here on a busy hour, and a bound on them missed 16 batches of
     read-ahead where 2 were asked for). grain's own read-ahead (500 elements by 16 threads) reads all 60 batches."""
