@@ -113,8 +113,8 @@ class _CountReads:
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_while_the_consumer_waits_no_more_than_the_read_ahead_is_read_at_392x518(image_root, gsv, workers, tmp_path):
     """Counts the batches read, not the bytes resident: those also hold what the allocator keeps and what a worker
-    loads on its first batches (a batch or two more here on a busy hour, and a bound on them missed 16 batches of
-    read-ahead where 2 were asked for). grain's own read-ahead (500 elements by 16 threads) reads all 60 batches."""
+    loads on its first batches (up to six batches' worth in one worker here on a busy hour), and a bound on them
+    missed 16 batches of read-ahead where 2 were asked for. grain's own read-ahead (500 by 16 threads) reads all 60."""
     size, read_ahead, reads = (392, 518), 2, tmp_path / "reads"
     batches = gsv_batches(gsv, image_root, size, places_per_batch=4, seed=1, augment=False).repeat(60)
     iterator = to_iterator(batches.map(_CountReads(reads)), workers=workers, read_ahead=read_ahead)
