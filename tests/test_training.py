@@ -185,11 +185,10 @@ def test_a_diverged_run_stops_at_the_step_that_diverged_before_saving_past_it(wo
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A real 1.6 MB filesystem (a tmpfs; mounting one needs root): room for one checkpoint of the tiny run (about
-    1 MB), not two."""
+    """A real filesystem (a tmpfs; mounting one needs root), which `_leave_room` shrinks while a run writes to it."""
     disk = tmp_path / "small_disk"
     disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1600k", "tmpfs", str(disk)], capture_output=True,
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)], capture_output=True,
                              text=True)
     if mounted.returncode:
         pytest.skip(f"this machine does not let the tests mount a tmpfs ({mounted.stderr.strip()})")
@@ -197,12 +196,23 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "--lazy", str(disk)], check=True)
 
 
+def _leave_room(disk: Path, room_kib: int) -> None:
+    """Shrinks the tmpfs to what it holds plus `room_kib`."""
+    used_kib = shutil.disk_usage(disk).used // 1024
+    subprocess.run(["mount", "-o", f"remount,size={used_kib + room_kib}k", str(disk)], check=True)
+
+
 @pytest.mark.slow
 def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(world, straight, tmp_path,
                                                                              small_disk):
-    full = subprocess.run(_command(world, small_disk / "run", 8), capture_output=True, text=True, env=RUN_ENV)
-    lines = [line for line in full.stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
-    assert full.returncode == 2 and len(lines) == 1, full.stderr[-3000:]  # one line: no traceback, no log
+    full = _start(world, small_disk / "run", 8, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _wait_for_checkpoint(full, small_disk / "run" / "checkpoints", 4)
+    # Room for the metrics of the next 4 steps (saving is synchronous on CPU), not for a checkpoint: one of this run
+    # takes 0.84 to 1.1 MB, as TensorStore happens to batch its writes (a fixed 1.6 MB disk once failed at step 4).
+    _leave_room(small_disk, 256)
+    stderr = full.communicate(timeout=600)[1]
+    lines = [line for line in stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+    assert full.returncode == 2 and len(lines) == 1, stderr[-3000:]  # one line: no traceback, no log
     assert lines[0].startswith(f"error: {small_disk / 'run' / 'checkpoints'}: cannot write the checkpoint of step 8 (")
     assert lines[0].endswith("; the earlier checkpoints [4] are intact"), lines[0]
     moved = tmp_path / "bigger_disk" / "run"
