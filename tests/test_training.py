@@ -208,7 +208,7 @@ def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(wo
     full = _start(world, small_disk / "run", 8, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     _wait_for_checkpoint(full, small_disk / "run" / "checkpoints", 4)
     # Room for the metrics of the next 4 steps (saving is synchronous on CPU), not for a checkpoint: one of this run
-    # takes 0.84 to 1.1 MB, as TensorStore happens to batch its writes (a fixed 1.6 MB disk once failed at step 4).
+    # takes 840 to 1,076 KiB, as TensorStore happens to batch its writes (a fixed 1.6 MB disk once failed at step 4).
     _leave_room(small_disk, 256)
     stderr = full.communicate(timeout=600)[1]
     lines = [line for line in stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
