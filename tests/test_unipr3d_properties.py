@@ -142,3 +142,20 @@ def test_assignment_maps_follow_the_dustbin_and_the_frame_mask(model_and_variabl
     # sequence sum to the number of clusters, up to the few Sinkhorn iterations.
     for m in maps.values():
         np.testing.assert_allclose(m.sum(axis=(1, 2, 3)), HEADS.num_clusters, rtol=0.02)
+
+
+def test_loaded_variables_are_shaped_not_drawn_and_the_others_are_those_of_a_whole_init():
+    from flax import traverse_util
+
+    whole = traverse_util.flatten_dict(init_unipr3d(CONFIG, jax.random.key(0))[1])
+    loaded = (("params", "aggregator"), ("params", "geo_salad_head"))
+    part = traverse_util.flatten_dict(init_unipr3d(CONFIG, jax.random.key(0), loaded=loaded)[1])
+    assert part.keys() == whole.keys()
+    drawn = [path for path in part if path[:2] not in loaded]
+    assert ("lora", "aggregator") in {path[:2] for path in drawn}  # the adapters of a loaded aggregator are drawn
+    for path, value in part.items():
+        if path in drawn:  # by another program than the whole init: within rounding
+            np.testing.assert_allclose(value, whole[path], rtol=1e-6, atol=1e-7, err_msg="/".join(path))
+        else:
+            assert isinstance(value, jax.ShapeDtypeStruct), "/".join(path)
+            assert (value.shape, value.dtype) == (whole[path].shape, whole[path].dtype), "/".join(path)

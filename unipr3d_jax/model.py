@@ -75,13 +75,28 @@ class UniPR3D(nn.Module):
         return descriptor
 
 
-def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2):
-    """Random variables ({"params"}, plus {"lora"} when config.backbone.lora_rank > 0) for this config."""
+def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2, loaded: tuple[tuple[str, ...], ...] = ()):
+    """Random variables ({"params"}, plus {"lora"} when config.backbone.lora_rank > 0) for this config.
+
+    `loaded`: path prefixes, e.g. ("params", "aggregator"), of variables the caller replaces with weights it loads.
+    They are not drawn, only shaped (jax.ShapeDtypeStruct leaves): the program computes just the others (at full
+    size the aggregator is 909 of the model's 919 million parameters). The others get the values a whole init gives.
+    """
     grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
     side = grid * config.backbone.patch_size
+    images = jnp.zeros((1, frames, side, side, 3), jnp.float32)
     # The variables do not depend on how attention is computed: XLA's, which builds for any platform and batch.
     shaping = UniPR3D(config.replace(attention_implementation="xla"))
-    return UniPR3D(config), jax.jit(shaping.init)(rng, jnp.zeros((1, frames, side, side, 3), jnp.float32))
+    shaped = {}  # the loaded leaves' shapes, seen while tracing
+
+    def drawn(key):
+        flat = traverse_util.flatten_dict(shaping.init(key, images))
+        shaped.update({p: jax.ShapeDtypeStruct(v.shape, v.dtype) for p, v in flat.items()
+                       if any(p[:len(prefix)] == prefix for prefix in loaded)})
+        return {p: v for p, v in flat.items() if p not in shaped}
+
+    values = jax.jit(drawn)(rng)
+    return UniPR3D(config), traverse_util.unflatten_dict({**values, **shaped})
 
 
 def variable_shapes(config: BackboneConfig | UniPR3DConfig) -> dict[tuple[str, ...], tuple[int, ...]]:

@@ -45,7 +45,9 @@ def initial_model(config, rng) -> tuple[UniPR3DConfig, dict]:
     """(model config, variables) to start a run from, as config.init asks."""
     init = config.init
     model = model_from_section(config)
-    _, variables = init_unipr3d(model, rng)
+    loaded = ((("params", "aggregator"),) if init.backbone else ()) + (
+        tuple(("params", head) for head in HEADS) if init.heads else ())
+    _, variables = init_unipr3d(model, rng, loaded=loaded)
     if init.backbone:
         backbone, backbone_variables = load_backbone(init.backbone, scan_layers=model.backbone.scan_layers)
         check_backbone_fits(model, backbone.config, init.backbone)
