@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jax
 
+from unipr3d_jax import compile_cache
 from unipr3d_jax.cli import image_size, positive_int
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data import msls, synthetic
@@ -88,6 +89,7 @@ def main(argv=None) -> int:
     config = load_config_file(args.config)
     config.workdir = str(args.workdir / "train")
     config.data.root = str(world / "msls")
+    compile_cache.enable(config.compile_cache, "config.compile_cache")  # the run's, from the first compile on
     ensure_world(world / "msls", tuple(config.data.cities), args.train_frames, args.val_frames, args.world_image_size,
                  args.workers)
     size_hw, batch = tuple(config.data.image_size), config.validation.batch_size
