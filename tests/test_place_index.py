@@ -368,3 +368,13 @@ def test_query_flags_for_another_kind_of_index_and_a_damaged_index_file_are_one_
     assert main(["query", "--index", str(tmp_path / "ivf"), *common]) == 1
     err = capsys.readouterr().err
     assert err.startswith(f"error: {approximate}: a damaged approximate index file (") and err.count("\n") == 1
+
+
+def test_a_compile_cache_that_cannot_be_made_is_one_error_line_before_any_work(tmp_path, capsys):
+    taken = tmp_path / "a_file"
+    taken.write_text("")
+    assert main(["query", "--index", str(tmp_path / "no_index"), "--images", str(tmp_path / "no_images"),
+                 "--compile-cache", str(taken)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --compile-cache: cannot create the compilation cache {taken}/") and err.count(
+        "\n") == 1

@@ -4,6 +4,7 @@
     --batch-size N      items per batch (config key batch_size)
     --checkpoint PATH   a model directory or a PyTorch checkpoint
     --workdir DIR       where a command keeps what it writes
+    --compile-cache DIR compiled programs kept for the next run (config key compile_cache)
 """
 
 from __future__ import annotations
@@ -72,6 +73,15 @@ def add_attention(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--attention", choices=[k for k in ATTENTION_IMPLEMENTATIONS if k], default=None,
                         help="how attention is computed (default: the platform's, docs/accelerators.md)")
+
+
+def add_compile_cache(parser: argparse.ArgumentParser) -> None:
+    from unipr3d_jax.compile_cache import default_folder
+
+    parser.add_argument("--compile-cache", default=default_folder(), metavar="DIR",
+                        help="keep compiled programs here for the next run, in a folder per processor ('' for none; "
+                        "default $JAX_COMPILATION_CACHE_DIR, else ~/.cache/unipr3d_jax/compiled), as train.py's and "
+                        "eval.py's config.compile_cache")
 
 
 def add_batch_size(parser: argparse.ArgumentParser, default: int) -> None:

@@ -6,8 +6,8 @@ import argparse
 import math
 import sys
 
-from unipr3d_jax.cli import (add_attention, add_batch_size, add_image_size, exit_at_once, positive_float,
-                             positive_int)
+from unipr3d_jax.cli import (add_attention, add_batch_size, add_compile_cache, add_image_size, exit_at_once,
+                             positive_float, positive_int)
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.retrieval.approximate import INDEX_KINDS, IndexSettings
 
@@ -56,6 +56,7 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_argument("--video-stride", type=positive_int, default=10, help="keep every n-th video frame")
         add_batch_size(sub, 8)
         add_attention(sub)
+        add_compile_cache(sub)
         sub.add_argument("--stall-timeout", type=_seconds, default=DEFAULT_STALL_TIMEOUT, metavar="SECONDS",
                          help="stop, naming why, when a batch of images takes longer than this to read (a hung "
                          f"network mount, say); 0: wait for ever (default {DEFAULT_STALL_TIMEOUT:g})")
@@ -89,12 +90,14 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from unipr3d_jax import compile_cache
     from unipr3d_jax.place_index.build import build
     from unipr3d_jax.place_index.query import query
 
     args = _parser().parse_args(argv)
     try:
         _join_processes(args)
+        compile_cache.enable(args.compile_cache, "--compile-cache")
         return build(args) if args.command == "build" else query(args)
     except InputStalled as error:  # a read that never returns holds a thread the process would wait for
         exit_at_once(str(error))
