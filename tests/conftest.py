@@ -25,8 +25,9 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
-# The folder train.py and eval.py use under that cache (one per processor): JAX's key for a program also holds the
-# folder (XLA's autotuning cache lies in it), so only processes that share the folder share their programs.
+# The folder the commands use under that cache (one per processor; train.py, eval.py, the demo, the place index):
+# JAX's key for a program also holds the folder (XLA's autotuning cache lies in it), so only processes that share the
+# folder share their programs.
 from unipr3d_jax import compile_cache  # noqa: E402
 
 compile_cache.enable(os.environ["JAX_COMPILATION_CACHE_DIR"], "JAX_COMPILATION_CACHE_DIR")
