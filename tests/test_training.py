@@ -174,13 +174,101 @@ def test_a_diverged_run_stops_at_the_step_that_diverged_before_saving_past_it(wo
     config.max_bad_steps = 2
     config.log_every_steps, config.checkpoint.every_steps = 10, 2
     run = Run(config)
-    with pytest.raises(TrainingDiverged, match="3 consecutive micro-batches .* stopped at step 4 without saving. "
-                                               r"The last checkpoint \(2\) is intact"):
+    with pytest.raises(TrainingDiverged, match="3 consecutive micro-batches .* stopped at step 4 without saving, "
+                                               r"and the last checkpoint \(2\) is intact"):
         run.run()
     run.close()
     assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir()) == [2]
     assert [r.getMessage().split(":")[0] for r in caplog.records if "non-finite" in r.getMessage()] == [
         "step 2", "step 3", "step 4"]
+
+
+def _train(world, workdir, steps, *overrides):
+    return subprocess.run(_command(world, workdir, steps) + list(overrides), capture_output=True, text=True,
+                          env=RUN_ENV)
+
+
+def _own_lines(stderr: str) -> list[str]:
+    """stderr without the progress bar."""
+    return [line for line in stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+SCANNED, WITH_CHANGES = "--config.model.backbone.scan_layers=True", "--config.resume_with_changes=True"
+
+
+@pytest.mark.slow
+def test_a_resume_in_the_other_parameter_layout_is_refused_and_leaves_the_checkpoints_as_they_are(world, straight,
+                                                                                                 tmp_path):
+    per_layer = tmp_path / "per_layer"
+    shutil.copytree(straight, per_layer)
+    before = _listing(per_layer / "checkpoints")
+    refused = _train(world, per_layer, 8, SCANNED, WITH_CHANGES)
+    assert refused.returncode == 2 and _own_lines(refused.stderr) == [
+        f"error: config.model: the checkpoints in {per_layer / 'checkpoints'} hold the parameters of another "
+        "layout: model.backbone.scan_layers True (checkpoints: False); set it back to resume this workdir (its "
+        "checkpoints are left as they are), or train in a new workdir"], refused.stderr[-3000:]
+    assert _listing(per_layer / "checkpoints") == before == ["4", "8"]
+    again = _train(world, per_layer, 8)  # the command that made them
+    assert again.returncode == 0 and "at step 8" in again.stderr, again.stderr[-3000:]
+
+    scanned = tmp_path / "scanned"
+    made = _train(world, scanned, 4, SCANNED)
+    assert made.returncode == 0, made.stderr[-3000:]
+    refused = _train(world, scanned, 4, WITH_CHANGES)
+    assert refused.returncode == 2 and "model.backbone.scan_layers False (checkpoints: True)" in refused.stderr
+    assert _listing(scanned / "checkpoints") == ["4"]
+    again = _train(world, scanned, 4, SCANNED)
+    assert again.returncode == 0 and "at step 4" in again.stderr, again.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_a_workdir_whose_checkpoints_were_all_set_aside_is_refused_instead_of_trained_from_step_0(world, straight,
+                                                                                                  tmp_path):
+    workdir = tmp_path / "run"
+    shutil.copytree(straight, workdir)
+    for step in (4, 8):
+        shutil.rmtree(workdir / "checkpoints" / str(step) / "state")
+    damaged = _train(world, workdir, 8)
+    assert damaged.returncode == 2 and _own_lines(damaged.stderr)[-1] == (
+        f"error: {workdir / 'checkpoints'}: none of the checkpoints [4, 8] can be read; move the directory away to "
+        "start again"), damaged.stderr[-3000:]
+    again = _train(world, workdir, 8)
+    assert again.returncode == 2 and _own_lines(again.stderr) == [
+        f"error: config.workdir: {workdir / 'checkpoints'} holds no readable checkpoint, only the unreadable ones set "
+        "aside as 4.damaged, 8.damaged; starting again would train from step 0: move them away to do so, or train in "
+        "a new workdir"], again.stderr[-3000:]
+    assert _listing(workdir / "checkpoints") == ["4.damaged", "8.damaged"]
+
+
+@pytest.mark.slow
+def test_a_diverged_run_ends_in_one_error_line_that_says_no_checkpoint_was_written(world, tmp_path):
+    diverged = _train(world, tmp_path / "run", 12, "--config.optimizer.learning_rate=1e30",
+                      "--config.max_bad_steps=2")
+    last = _own_lines(diverged.stderr)[-1]
+    assert diverged.returncode == 2 and "Traceback" not in diverged.stderr, diverged.stderr[-3000:]
+    assert last.startswith("error: 3 consecutive micro-batches had a non-finite loss or gradients (more than "
+                           "max_bad_steps=2); stopped at step 4 without saving, and no checkpoint was written: "), last
+    assert not (tmp_path / "run" / "model").exists()
+    assert not [p for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()]
+
+
+@pytest.mark.slow
+def test_a_training_set_left_without_a_usable_sample_says_so(world, tmp_path):
+    root = tmp_path / "msls"
+    shutil.copytree(world / "msls", root)
+    images = sorted(root.rglob("*.jpg"))
+    for image in images[::4]:  # a quarter truncated: every tuple of 11 sequences holds one
+        image.write_bytes(image.read_bytes()[:200])
+    command = _command(world, tmp_path / "run", 8) + [f"--config.data.root={root}", "--config.data.on_bad_image=skip"]
+    result = subprocess.run(command, capture_output=True, text=True, env=RUN_ENV)
+    last = _own_lines(result.stderr)[-1]
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert last.startswith("error: data: an epoch's ") and (
+        "data.on_bad_image='skip' left out at least " in last and f"nothing is left to train on in {root}" in last)
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ from ml_collections import config_flags
 
 from unipr3d_jax.cli import exit_at_once, run_config_command
 from unipr3d_jax.data.pipelines import InputStalled
-from unipr3d_jax.training.loop import INTERRUPTED, train
+from unipr3d_jax.training.loop import INTERRUPTED, TrainingDiverged, train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None,
                                           "training settings: a file (configs/seq5.py) or a packaged recipe (seq5)")
@@ -31,7 +31,7 @@ def main(argv) -> int:
         result = train(_CONFIG.value)
     except InputStalled as error:  # a stuck reader thread would keep the process from exiting
         exit_at_once(str(error))
-    except (ValueError, OSError) as error:  # settings (ConfigError), data, weights, a disk that refuses a checkpoint
+    except (ValueError, OSError, TrainingDiverged) as error:  # settings (ConfigError), data, weights, a full disk
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"{result['status']} at step {result['step']} ({result['skipped']} non-finite micro-batches skipped)")

@@ -34,6 +34,10 @@ def batch_shapes(config, global_batch: int) -> dict[str, jax.ShapeDtypeStruct]:
     return shapes
 
 
+class NoTrainingBatch(ValueError):
+    """An epoch gave no batch: every sample but a few was left out as unusable."""
+
+
 class TrainingData:
     """The configured training set (read once) and its epochs."""
 
@@ -64,10 +68,21 @@ class TrainingData:
         else:
             raise ValueError(f"data.kind must be one of {KINDS}, got {config.kind!r}")
         self.size_hw = size
+        self.samples_per_epoch = per_epoch
         self.steps_per_epoch = per_epoch // global_batch
         if self.steps_per_epoch < 1:
             raise ValueError(f"data: {per_epoch} training {'queries' if config.kind == 'msls' else 'places'} per "
                              f"epoch do not fill one batch of batch_size={global_batch}")
+
+    def no_batch(self) -> NoTrainingBatch:
+        """The error of an epoch that gave no batch (only data.on_bad_image='skip' drops samples)."""
+        kind = "queries" if self.config.kind == "msls" else "places"
+        left = self.samples_per_epoch - self.local_batch + 1
+        return NoTrainingBatch(
+            f"data: an epoch's {self.samples_per_epoch} training {kind} gave no batch of {self.local_batch}: "
+            f"data.on_bad_image={self.config.on_bad_image!r} left out at least {left} of them as unusable (the "
+            f"warnings above name their images); nothing is left to train on in "
+            f"{self.config.root or self.config.tfds_dir}")
 
     def images_per_step(self, global_batch: int) -> int:
         c = self.config

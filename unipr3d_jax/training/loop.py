@@ -18,11 +18,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from flax import traverse_util
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from unipr3d_jax import compile_cache
-from unipr3d_jax.config import UniPR3DConfig
+from unipr3d_jax.config import RUNTIME_FIELDS, UniPR3DConfig
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
 from unipr3d_jax.inference import Describer
@@ -36,7 +37,7 @@ from unipr3d_jax.training.metrics_log import MetricsLog
 from unipr3d_jax.training.model_init import initial_model
 from unipr3d_jax.training.optimizer import (learning_rate_schedule, make_optimizer, merge_variables, split_variables,
                                             trainable_paths)
-from unipr3d_jax.training.settings import ConfigError, check_config
+from unipr3d_jax.training.settings import ConfigError, check_config, model_from_section
 from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
 from unipr3d_jax.training.step import TrainState, compile_train_step, loss_function, new_state
 from unipr3d_jax.weights.model_dir import config_from_json, config_to_json, write_model_dir
@@ -94,6 +95,20 @@ def abstract_state(mesh, model_config: UniPR3DConfig, optimizer, stage: Stage) -
     return abstract_on_mesh(mesh, like), paths
 
 
+def layout_changes(stored: UniPR3DConfig, new: UniPR3DConfig) -> list[str]:
+    """The model settings ("model.backbone.scan_layers True (checkpoints: False)") in which `new` differs from
+    `stored` when their variables differ in paths or shapes; none when only how the model computes differs."""
+    def shapes(model_config):
+        variables = jax.eval_shape(lambda: init_unipr3d(model_config, jax.random.PRNGKey(0))[1])
+        return jax.tree.map(lambda leaf: leaf.shape, variables)
+
+    old_flat, new_flat = (traverse_util.flatten_dict(c.to_dict(), sep=".") for c in (stored, new))
+    differ = sorted(k for k in old_flat if old_flat[k] != new_flat[k] and k.split(".")[-1] not in RUNTIME_FIELDS)
+    if not differ or shapes(stored) == shapes(new):
+        return []
+    return [f"model.{k} {new_flat[k]!r} (checkpoints: {old_flat[k]!r})" for k in differ]
+
+
 class PendingMetrics:
     """The metrics of the steps dispatched since the last sync step, still on the devices, and the window's wall
     time; `flush` fetches them in one transfer and hands each step's to a callback in order."""
@@ -135,13 +150,12 @@ class Run:
             self.lock.acquire()
         self.checkpoints = TrainCheckpoints(self.workdir / "checkpoints", config.checkpoint.every_steps,
                                             config.checkpoint.keep)
-        if self.checkpoints.latest_step() is not None:  # before the data and the weights are read
-            try:
-                check_resumed_config(self.workdir / "config.json", config)
-            except ConfigError:
-                self.checkpoints.close()
-                self.lock.release()
-                raise
+        try:  # before the data and the weights are read
+            self._check_resumable()
+        except BaseException:
+            self.checkpoints.close()
+            self.lock.release()
+            raise
         self.mesh = make_mesh(config.mesh.model, jax.devices()[:config.mesh.devices or None])
         self.data = TrainingData(config.data, config.batch_size, config.seed)
         self.stages = plan_stages(config, self.data.steps_per_epoch)
@@ -153,6 +167,24 @@ class Run:
                                        config.validation.sequence_length) if config.validation.dataset else None
         if jax.process_index() == 0:
             (self.workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+
+    def _check_resumable(self) -> None:
+        """A workdir whose checkpoints were all set aside is not trained again from step 0 in silence; a resume keeps
+        the stored settings (or says so) and the parameter layout of its checkpoints."""
+        directory = self.workdir / "checkpoints"
+        if self.checkpoints.latest_step() is None:
+            set_aside = sorted(p.name for p in directory.glob("*.damaged"))
+            if set_aside:
+                raise ConfigError(f"config.workdir: {directory} holds no readable checkpoint, only the unreadable ones "
+                                  f"set aside as {', '.join(set_aside)}; starting again would train from step 0: "
+                                  "move them away to do so, or train in a new workdir")
+            return
+        check_resumed_config(self.workdir / "config.json", self.config)
+        differ = layout_changes(config_from_json(self.workdir / MODEL_CONFIG_FILE), model_from_section(self.config))
+        if differ:
+            raise ConfigError(f"config.model: the checkpoints in {directory} hold the parameters of another layout: "
+                              f"{', '.join(differ)}; set it back to resume this workdir (its checkpoints are left as "
+                              "they are), or train in a new workdir")
 
     # --- state -------------------------------------------------------------------------------------------------
     def _optimizer(self, stage: Stage):
@@ -311,12 +343,13 @@ class Run:
     def _next_batch(self, iterator, position, model, state):
         """(the next batch on the devices, the iterator, the data position after it), into the next epoch at the
         end of one."""
-        try:
-            batch = next(iterator)
-        except StopIteration:
+        batch = next(iterator, None)
+        if batch is None:
             position = {"epoch": position["epoch"] + 1, "iterator": None, "mined": None}
             iterator, position = self._epoch_iterator(position, model, state)
-            batch = next(iterator)
+            batch = next(iterator, None)
+            if batch is None:
+                raise self.data.no_batch()
         return global_batch(self.mesh, batch), iterator, dict(position, iterator=iterator.get_state())
 
     def _mine(self, model, state, epoch: int) -> list:
@@ -334,11 +367,12 @@ class Run:
                      step, metrics["loss"], streak, int(metrics["skipped"]))
         if streak > self.config.max_bad_steps:
             self.checkpoints.wait()
+            last = self.checkpoints.latest_step()
+            kept = "no checkpoint was written" if last is None else f"the last checkpoint ({last}) is intact"
             raise TrainingDiverged(
                 f"{streak} consecutive micro-batches had a non-finite loss or gradients (more than "
-                f"max_bad_steps={self.config.max_bad_steps}); stopped at step {step} without saving. The last "
-                f"checkpoint ({self.checkpoints.latest_step()}) is intact: lower optimizer.learning_rate, try "
-                "model.backbone.compute_dtype='float32', or check the data")
+                f"max_bad_steps={self.config.max_bad_steps}); stopped at step {step} without saving, and {kept}: "
+                "lower optimizer.learning_rate, try model.backbone.compute_dtype='float32', or check the data")
 
     def _validation_due(self, step: int) -> bool:
         every = self.config.validation.every_steps or self.data.steps_per_epoch  # 0: every epoch
