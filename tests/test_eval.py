@@ -204,7 +204,7 @@ def _check_prediction_images(folder, places, predictions):
 
 
 def test_search_and_projection_settings_are_checked_naming_their_keys():
-    from unipr3d_jax.eval_command import check_config
+    from unipr3d_jax.eval_settings import check_config
 
     config = eval_config("nordland")
     config.search_mode, config.chunk_size = "resident", 0

@@ -251,3 +251,49 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     with_xla = build(_tiny_eval(tmp_path, sequence_length=2, image_size=(56, 70), attention_implementation="xla"),
                      resolve("h100:1").devices, 3)
     assert verdict["flops"] == compiled_module.program_flops(with_xla.function.lower(*with_xla.args)) > 0
+
+
+@needs_gpu
+@pytest.mark.parametrize("arguments, error", [
+    (["--config", "seq5:tiny", "--config.grad_accumulation=0"],
+     "config.grad_accumulation: must be >= 1, got 0 (on h100:2)"),
+    (["--config", "seq5:tiny", "--config.batch_size=0"], "config.batch_size: must be >= 1, got 0 (on h100:2)"),
+    (["--config", "seq5:tiny", "--config.mesh.devices=4"],
+     "config.mesh.devices: must be between 0 (all) and the 2 devices, got 4 (on h100:2)"),
+    (["--config", "eval:nowhere"], "config.datasets (the --config variant): unknown ['nowhere']; choose from ["),
+    (["--config", "eval", "--json", "{tmp}"], "--json {tmp}: is a directory; name a file, e.g. {tmp}/plan.json"),
+    (["--config", "eval", "--json", "{tmp}/file/plan.json"], "--json {tmp}/file/plan.json: {tmp}/file is a file, not a "
+                                                           "folder"),
+])
+def test_the_command_refuses_what_the_runs_refuse_and_an_unwritable_json_before_compiling(tmp_path, arguments, error):
+    (tmp_path / "file").write_text("")
+    command = [sys.executable, "-m", "unipr3d_jax.plan", "--target", "h100:2",
+               *(a.replace("{tmp}", str(tmp_path)) for a in arguments)]
+    run = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stdout == "", run.stdout + run.stderr[-2000:]  # no table: nothing compiled
+    line, = run.stderr.splitlines()
+    assert line.startswith("error: " + error.replace("{tmp}", str(tmp_path))), line
+
+
+def test_find_batch_says_when_it_stopped_at_its_ceiling_and_not_otherwise(monkeypatch, capsys):
+    class FakeTarget:
+        name, count, devices, usable_bytes, platform, chip, peak_flops = "fake:4", 4, (), 540, "gpu", "fake", {}
+
+    largest = [None]
+    monkeypatch.setattr(report, "resolve", lambda name: FakeTarget())
+    for module in (report, compiled_module):
+        monkeypatch.setattr(module, "build", lambda config, devices, batch: batch or 8)
+        monkeypatch.setattr(module, "compile_for", lambda target, batch: Verdict(
+            "eval_forward", target.name, 4, batch, batch, "float32", "xla", 0.0,
+            largest[0] is None or batch <= largest[0]))
+    result = report.plan(_recipe("configs/eval.py"), "eval", ["fake:4"], None, True)
+    assert result["largest_batch"]["fake:4"]["largest_batch"] == compiled_module.MAX_BATCH
+    assert result["largest_batch"]["fake:4"]["at_search_ceiling"] is True
+    ceiling = compiled_module.MAX_BATCH
+    assert (f"largest batch that fits: {ceiling}, the search's ceiling ({ceiling}): larger batches were not "
+            "tried") in capsys.readouterr().err
+    largest[0] = 44
+    result = report.plan(_recipe("configs/eval.py"), "eval", ["fake:4"], None, True)
+    assert result["largest_batch"]["fake:4"] | {"tried": None} == {"largest_batch": 44, "at_search_ceiling": False,
+                                                                   "tried": None}
+    assert capsys.readouterr().err.splitlines()[-1] == "eval on fake:4: largest batch that fits: 44"

@@ -2,6 +2,7 @@
 silent wrong result."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -15,7 +16,7 @@ from safetensors.numpy import load_file, save_file
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.salad_lists import nordland
-from unipr3d_jax.eval_command import check_config
+from unipr3d_jax.eval_settings import check_config
 from unipr3d_jax.training.settings import ConfigError
 from unipr3d_jax.training.workdir import WorkdirLock, check_resumed_config
 
@@ -352,3 +353,27 @@ def test_a_full_disk_is_one_error_line_and_leaves_nothing(tmp_path, fixtures_dir
     assert len(errors) == 1 and errors[0].startswith(f"error: {out}: not written ("), finished.stderr[-3000:]
     assert errors[0].endswith("; nothing of it was left behind")
     assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*")] == []
+
+
+def _without_platforms() -> dict:
+    return {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
+
+
+def test_a_command_starts_without_the_plugins_errors_where_there_is_no_accelerator():
+    """The project's environment holds the planner's TPU and GPU plugins (the Makefile installs them with dev)."""
+    result = subprocess.run([sys.executable, str(REPO / "train.py"), "--config", f"{REPO / 'configs/seq5.py'}:tiny",
+                             "--config.mesh.devices=1"], capture_output=True, text=True, env=_without_platforms(),
+                            timeout=120)
+    assert result.returncode == 2  # past the device count: JAX has looked for devices
+    assert result.stderr.splitlines() == ["error: config.data.root: set it to the msls dataset folder"], result.stderr
+
+
+@pytest.mark.parametrize("setting, gpu_seen, platforms",
+                         [(None, False, "cpu"), (None, True, ""), ("", False, ""), ("cpu", True, "cpu")])
+def test_the_platform_is_left_to_jax_where_it_sees_an_accelerator_or_the_user_chose(setting, gpu_seen, platforms):
+    env = _without_platforms() if setting is None else dict(os.environ, JAX_PLATFORMS=setting)
+    probe = ("import jax; from jax._src import hardware_utils; "
+             f"hardware_utils.has_visible_nvidia_gpu = lambda: {gpu_seen}; "
+             "import unipr3d_jax; print(repr(jax.config.jax_platforms or ''))")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == repr(platforms), result.stderr

@@ -18,7 +18,8 @@ from safetensors.numpy import load_file, save_file
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.synthetic import write_msls
-from unipr3d_jax.eval_command import check_config, run
+from unipr3d_jax.eval_command import run
+from unipr3d_jax.eval_settings import check_config
 from unipr3d_jax.retrieval.projection import fit_projection, moments_of, save_projection
 
 pytestmark = pytest.mark.slow

@@ -22,8 +22,9 @@ def installed(tmp_path_factory):
     dependencies through a path entry, but not its editable install of the project (a path entry's own .pth files
     are not read)."""
     root = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
-                    str(root / "dist"), str(REPO)], check=True, capture_output=True, timeout=300)
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
+                            str(root / "dist"), str(REPO)], check=True, capture_output=True, text=True, timeout=300)
+    assert "Warning" not in built.stdout + built.stderr, built.stderr[-3000:]  # e.g. setuptools' undeclared packages
     (wheel,) = (root / "dist").glob("unipr3d_jax-*.whl")
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root / "env")], check=True, timeout=120)
     python = root / "env" / "bin" / "python"

@@ -2,6 +2,10 @@
 
 import importlib
 
+from unipr3d_jax.platforms import cpu_where_no_accelerator
+
+cpu_where_no_accelerator()  # before anything asks JAX for devices: quiet plugins on a machine without their hardware
+
 # Each public name and the module it lives in, imported on first use: a process that needs one part of the package
 # (the input pipeline's worker processes) does not import Flax and the model.
 _HOMES = {

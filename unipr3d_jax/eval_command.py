@@ -27,10 +27,10 @@ from ml_collections import config_flags
 
 from unipr3d_jax import compile_cache
 from unipr3d_jax.cli import exit_at_once, run_config_command
-from unipr3d_jax.config import ATTENTION_IMPLEMENTATIONS
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.data import vg_format
-from unipr3d_jax.data.registry import DATASETS, SEQUENCE_DATASETS, load_dataset
+from unipr3d_jax.data.registry import SEQUENCE_DATASETS, load_dataset
+from unipr3d_jax.eval_settings import OWN_FOLDERS, check_config, dataset_names, search_settings
 from unipr3d_jax.evaluation import (
     evaluate_places,
     format_table,
@@ -41,25 +41,17 @@ from unipr3d_jax.evaluation import (
 )
 from unipr3d_jax.inference import Describer
 from unipr3d_jax.provenance import content_digest, weights_fingerprint
-from unipr3d_jax.retrieval import STORE_DTYPES
-from unipr3d_jax.retrieval.approximate import IndexSettings
 from unipr3d_jax.retrieval.projection import ProjectionSettings, load_projection
-from unipr3d_jax.retrieval.searcher import SearchSettings
 from unipr3d_jax.sharding import initialize_distributed
 
-OWN_FOLDERS = "folders"  # datasets=folders: config.database_folder and config.queries_folder
 DEFAULT_CONFIG = "eval"  # the packaged configs/eval.py
 # No default here: config_flags would read the command line at import. console_main adds the default recipe.
 _CONFIG = config_flags.DEFINE_config_file("config", None, f"evaluation settings (default {DEFAULT_CONFIG})")
 
 
-def _dataset_names(config) -> list[str]:
-    return [n.strip() for n in config.datasets.split(",") if n.strip()]
-
-
 def _runs(config):
     """(result name, dataset name, sequence length) for every evaluation to run."""
-    for name in _dataset_names(config):
+    for name in dataset_names(config):
         lengths = tuple(config.sequence_lengths) if name in SEQUENCE_DATASETS and config.sequence_lengths else (
             config.sequence_length,)
         for length in lengths:
@@ -97,12 +89,6 @@ def _resume_settings(config, variables) -> dict:
             "image_size": list(config.image_size),
             "batch_size": config.batch_size,
             "projection_file_sha256": content_digest(config.projection.file) if config.projection.file else None}
-
-
-def search_settings(config) -> tuple[SearchSettings, ProjectionSettings]:
-    return (SearchSettings(config.search_mode, config.search_backend, config.chunk_size,
-                           IndexSettings(**config.index.to_dict())),
-            ProjectionSettings(**config.projection.to_dict()))
 
 
 def run(config) -> dict:
@@ -159,49 +145,6 @@ def run(config) -> dict:
         raise OSError(f"the prediction images were not drawn (the results are saved in {workdir / 'results.json'}): "
                       + "; ".join(not_drawn))
     return results
-
-
-def check_config(config) -> None:
-    """Every setting that can be checked before a model or a dataset is read; raises naming the key."""
-    problems = []
-    if not config.ks or any(not isinstance(k, int) or k < 1 for k in config.ks):
-        problems.append(f"config.ks: must be positive integers, got {tuple(config.ks)}")
-    for key in ("top_k", "batch_size", "sequence_length", "read_ahead"):
-        if not isinstance(config[key], int) or config[key] < 1:
-            problems.append(f"config.{key}: must be a positive integer, got {config[key]!r}")
-    if isinstance(config.stall_timeout, bool) or not isinstance(config.stall_timeout, (int, float)) or not (
-            config.stall_timeout >= 0):
-        problems.append(f"config.stall_timeout: must be seconds >= 0 (0: wait for ever), got {config.stall_timeout!r}")
-    if not isinstance(config.save_predictions, int) or config.save_predictions < 0:
-        problems.append(f"config.save_predictions: must be a number of queries (0: none), got "
-                        f"{config.save_predictions!r}")
-    if config.save_only_wrong and not config.save_predictions:
-        problems.append("config.save_only_wrong: set config.save_predictions to how many queries to draw")
-    unknown = [n for n in _dataset_names(config) if n not in DATASETS and n != OWN_FOLDERS]
-    if unknown or not _dataset_names(config):
-        problems.append(f"config.datasets (the --config variant): unknown {unknown or 'none given'}; choose from "
-                        f"{sorted(DATASETS) + [OWN_FOLDERS]}")
-    if OWN_FOLDERS in _dataset_names(config):
-        for key in ("database_folder", "queries_folder"):
-            if not config[key]:
-                problems.append(f"config.{key}: datasets={OWN_FOLDERS} needs the folder of your \"@\"-format images")
-        if not config.positive_radius > 0:
-            problems.append(f"config.positive_radius: must be positive metres, got {config.positive_radius!r}")
-    if config.attention_implementation not in ("", *filter(None, ATTENTION_IMPLEMENTATIONS)):
-        problems.append(f"config.attention_implementation: must be '' (the platform's) or one of "
-                        f"{list(filter(None, ATTENTION_IMPLEMENTATIONS))}, got {config.attention_implementation!r}")
-    if config.store_dtype not in [d.name for d in STORE_DTYPES]:
-        problems.append(f"config.store_dtype: must be one of {[d.name for d in STORE_DTYPES]}, got "
-                        f"{config.store_dtype!r}")
-    if not isinstance(config.resume, bool):
-        problems.append(f"config.resume: must be True or False, got {config.resume!r}")
-    try:
-        search, projection = search_settings(config)
-        problems += [f"config.{problem}" for problem in search.problems() + projection.problems()]
-    except TypeError as error:  # a key that the index or projection settings do not have
-        problems.append(f"config.index / config.projection: {error}")
-    if problems:
-        raise ValueError("; ".join(problems))
 
 
 def main(argv) -> int:

@@ -22,7 +22,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from unipr3d_jax.cli import run_config_command
-from unipr3d_jax.plan.report import plan, write_json
+from unipr3d_jax.plan.report import check_json_destination, plan, write_json
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "a training recipe (configs/seq5.py, seq5:bf16) or eval's "
                                           "config (configs/eval.py, eval)")
@@ -42,6 +42,8 @@ def main(argv) -> int:
         raise app.UsageError("--config and --target are required, e.g. --config seq5 --target a100-80:1")
     config_name = Path(flags.FLAGS["config"].config_filename).stem
     try:
+        if _JSON.value:
+            check_json_destination(_JSON.value)
         result = plan(_CONFIG.value, config_name, _TARGET.value, _BATCH.value, _FIND.value)
     except (ValueError, RuntimeError) as error:  # a target, a setting, a program the compiler refuses
         print(f"error: {error}", file=sys.stderr)

@@ -12,12 +12,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from unipr3d_jax import eval_settings
 from unipr3d_jax.config import UniPR3DConfig, platform_compute_dtype
 from unipr3d_jax.inference import compiled_programs
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.sharding import abstract_on_mesh, batch_sharding, data_axis_size, make_mesh
 from unipr3d_jax.training.data import batch_shapes
 from unipr3d_jax.training.loop import abstract_state, plan_stages, stage_optimizer
+from unipr3d_jax.training import settings as training_settings
 from unipr3d_jax.training.settings import model_from_section
 from unipr3d_jax.training.step import compile_train_step, loss_function
 from unipr3d_jax.weights.model_dir import CONFIG_FILE, config_from_json
@@ -44,6 +46,17 @@ def build(config, devices, batch_size: int | None = None) -> Program:
     """The program of `config` (a training recipe or eval's config) on a mesh over `devices`, at `batch_size`
     (default: the config's)."""
     return (train_program if is_training_config(config) else eval_program)(config, devices, batch_size)
+
+
+def check_settings(config, devices: int, batch_size: int | None = None) -> None:
+    """The checks train.py or eval.py makes of the settings (not of the files they name) on `devices` devices, with
+    the batch the planner compiles; raises naming the key."""
+    if not is_training_config(config):
+        eval_settings.check_config(config)
+        return
+    config = config.copy_and_resolve_references()
+    config.batch_size = batch_size or config.batch_size
+    training_settings.check_settings(config, devices)
 
 
 def with_attention(config, implementation: str):

@@ -5,16 +5,18 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import os
 import platform
 import sys
+import tempfile
 from importlib import metadata
 from pathlib import Path
 
 import jax
 
 from unipr3d_jax.attention import FUSED_KERNEL_PLATFORM
-from unipr3d_jax.plan.compiled import Verdict, compile_for, find_batch, program_flops
-from unipr3d_jax.plan.programs import build, with_attention
+from unipr3d_jax.plan.compiled import MAX_BATCH, Verdict, compile_for, find_batch, program_flops
+from unipr3d_jax.plan.programs import build, check_settings, with_attention
 from unipr3d_jax.plan.targets import Target, resolve
 
 GIB = 2 ** 30
@@ -24,7 +26,12 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
     """Compiles the config's program for every target (and searches the largest batch with `search`), printing
     each verdict as it comes; the whole result for `write_json`."""
     rows, largest = [], {}
-    targets = [resolve(name) for name in target_names]  # every name checked before minutes of compiling
+    targets = [resolve(name) for name in target_names]  # every name and setting checked before minutes of compiling
+    for target in targets:
+        try:
+            check_settings(config, target.count, batch_size)
+        except ValueError as error:
+            raise ValueError(f"{error} (on {target.name})") from None
     print(header(), flush=True)
     for target in targets:
         _say(f"compiling {config_name} for {target.name} ({target.count} x {target.chip}) ...")
@@ -40,10 +47,18 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
         if search:
             found, tried = find_batch(config, target, verdict.batch_size, known=(verdict,),
                                       on_verdict=lambda v, t=target: print(table_row(config_name, v, t), flush=True))
-            largest[target.name] = {"largest_batch": found, "tried": [dataclasses.asdict(v) for v in tried]}
-            _say(f"{config_name} on {target.name}: largest batch that fits: {found if found else 'none'}")
+            ceiling = at_ceiling(found, tried)
+            largest[target.name] = {"largest_batch": found, "at_search_ceiling": ceiling,
+                                    "tried": [dataclasses.asdict(v) for v in tried]}
+            _say(f"{config_name} on {target.name}: largest batch that fits: {found if found else 'none'}"
+                 + (f", the search's ceiling ({MAX_BATCH}): larger batches were not tried" if ceiling else ""))
     return {"config": config_name, "verdicts": rows, "largest_batch": largest, "machine": machine(),
             "date": datetime.date.today().isoformat()}
+
+
+def at_ceiling(found: int | None, tried: list[Verdict]) -> bool:
+    """Whether the search stopped at MAX_BATCH rather than at a batch that does not fit."""
+    return found is not None and not any(not v.fits and v.batch_size > found for v in tried)
 
 
 def mfu(verdict: Verdict, target: Target) -> float | None:
@@ -108,14 +123,31 @@ def _processor() -> str:
 
 
 def _cpus() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
+def check_json_destination(path: str) -> None:
+    """--json must name a file that can be written (checked before the compiles, which take minutes at full
+    size)."""
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"--json {path}: is a directory; name a file, e.g. {target / 'plan.json'}")
+    existing = next(folder for folder in target.absolute().parents if folder.exists())
+    if not existing.is_dir():
+        raise ValueError(f"--json {path}: {existing} is a file, not a folder")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=target.parent).close()
+    except OSError as error:
+        raise ValueError(f"--json {path}: cannot write in {target.parent} ({error.strerror or error})") from None
+
+
 def write_json(path: str, result: dict) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(result, indent=2) + "\n")
+    """Whole or not at all: a temporary file beside `path`, renamed over it."""
+    target = Path(path)
+    with tempfile.NamedTemporaryFile("w", dir=target.parent, prefix=f".{target.name}.", delete=False) as file:
+        file.write(json.dumps(result, indent=2) + "\n")
+    os.replace(file.name, target)
     _say(f"wrote {path}")
 
 

@@ -115,7 +115,13 @@ def _fail(key: str, problem: str):
 
 
 def check_config(config: ConfigDict, device_count: int | None = None) -> None:
-    """Every check that needs no data or weights; raises naming the key to fix."""
+    """The settings, then the data and weights they name; raises naming the key to fix."""
+    check_settings(config, device_count)
+    check_paths(config)
+
+
+def check_settings(config: ConfigDict, device_count: int | None = None) -> None:
+    """Every check that needs no files, on `device_count` devices (default: JAX's); raises naming the key to fix."""
     devices = jax.device_count() if device_count is None else device_count
     if not 0 <= config.mesh.devices <= devices:
         _fail("mesh.devices", f"must be between 0 (all) and the {devices} devices, got {config.mesh.devices}")
@@ -168,7 +174,6 @@ def check_config(config: ConfigDict, device_count: int | None = None) -> None:
     v = config.validation
     if v.dataset and v.dataset not in DATASETS:
         _fail("validation.dataset", f"unknown dataset {v.dataset!r}; choose from {sorted(DATASETS)}")
-    check_paths(config)
 
 
 def check_paths(config: ConfigDict) -> None:
