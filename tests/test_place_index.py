@@ -361,13 +361,16 @@ def test_query_flags_for_another_kind_of_index_and_a_damaged_index_file_are_one_
         assert capsys.readouterr().err == (f"error: {flag}: {tmp_path / index} has {has}; the flag tunes {tunes} "
                                            "indexes only\n")
     approximate = tmp_path / "ivf" / "approximate-0.safetensors"
-    damaged = bytearray(approximate.read_bytes())
-    start = 8 + int.from_bytes(damaged[:8], "little")  # after safetensors' header: faiss's own header
-    damaged[start:start + 16] = b"\xff" * 16
-    approximate.write_bytes(bytes(damaged))
-    assert main(["query", "--index", str(tmp_path / "ivf"), *common]) == 1
-    err = capsys.readouterr().err
-    assert err.startswith(f"error: {approximate}: a damaged approximate index file (") and err.count("\n") == 1
+    built = approximate.read_bytes()
+    start = 8 + int.from_bytes(built[:8], "little")  # after safetensors' header: faiss's own header
+    last_value = len(built) - 4  # one float of the inverted lists: no header of faiss's would notice
+    for damage in (lambda b: b[:start] + b"\xff" * 16 + b[start + 16:],
+                   lambda b: b[:last_value] + np.float32(7.0).tobytes() + b[last_value + 4:]):
+        approximate.write_bytes(damage(built))
+        assert main(["query", "--index", str(tmp_path / "ivf"), *common]) == 1
+        err = capsys.readouterr().err
+        assert err == (f"error: {approximate}: a damaged approximate index file (its bytes differ from the sha256 "
+                       "recorded when it was built); build the index again\n")
 
 
 def test_a_compile_cache_that_cannot_be_made_is_one_error_line_before_any_work(tmp_path, capsys):

@@ -377,3 +377,16 @@ def test_the_platform_is_left_to_jax_where_it_sees_an_accelerator_or_the_user_ch
              "import unipr3d_jax; print(repr(jax.config.jax_platforms or ''))")
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=120)
     assert result.returncode == 0 and result.stdout.strip() == repr(platforms), result.stderr
+
+
+def test_a_projection_file_without_its_settings_is_one_error_line_naming_it(tmp_path, fixtures_dir):
+    path = tmp_path / "projection.safetensors"
+    save_file({"mean": np.zeros(3, np.float32), "components": np.eye(2, 3, dtype=np.float32),
+               "variances": np.ones(2, np.float32)}, str(path),
+              metadata={"format": "unipr3d-projection", "format_version": "1"})  # no "settings"
+    result = _eval(tmp_path, f"--config.checkpoint={fixtures_dir / 'unipr3d_tiny.safetensors'}",
+                   f"--config.projection.file={path}")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"error: {path}: projection metadata 'settings' is missing or unreadable (KeyError('settings')); expected "
+        "JSON with whiten, normalize and samples (fit the projection again)")

@@ -8,6 +8,7 @@ benchmarks/approximate_search.py). Published protocols search exactly: exact sta
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -20,7 +21,7 @@ from unipr3d_jax.retrieval.store import read_chunks
 INDEX_KINDS = ("exact", "ivf_flat", "ivf_pq", "hnsw")
 IVF_KINDS = ("ivf_flat", "ivf_pq")
 FORMAT = "unipr3d-approximate-index"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the index bytes' sha256 in the header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,10 +149,12 @@ class ApproximateIndex:
         from safetensors.numpy import save_file
 
         path = Path(path)
+        serialised = _faiss().serialize_index(self.index)
         metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
-                    "settings": json.dumps(dataclasses.asdict(self.settings)), "rows": str(self.rows)}
+                    "settings": json.dumps(dataclasses.asdict(self.settings)), "rows": str(self.rows),
+                    "index_sha256": hashlib.sha256(serialised.tobytes()).hexdigest()}
         partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-        save_file({"index": _faiss().serialize_index(self.index)}, str(partial), metadata=metadata)
+        save_file({"index": serialised}, str(partial), metadata=metadata)
         os.replace(partial, path)
 
     @classmethod
@@ -171,7 +174,10 @@ class ApproximateIndex:
             raise ValueError(f"{path}: not an approximate index file (format {metadata.get('format')!r})")
         if metadata.get("format_version") != str(FORMAT_VERSION):
             raise ValueError(f"{path}: index format version {metadata.get('format_version')}, this version reads "
-                             f"{FORMAT_VERSION}")
+                             f"{FORMAT_VERSION}; build the index again")
+        if hashlib.sha256(serialised.tobytes()).hexdigest() != metadata.get("index_sha256"):
+            raise ValueError(f"{path}: a damaged approximate index file (its bytes differ from the sha256 recorded "
+                             "when it was built); build the index again")
         try:
             settings = IndexSettings(**json.loads(metadata["settings"]))
             index = faiss.deserialize_index(serialised)

@@ -158,9 +158,13 @@ def load_projection(path: str | os.PathLike) -> Projection:
     missing = {"mean", "components", "variances"} - set(tensors)
     if missing:
         raise ValueError(f"{path}: projection lacks {sorted(missing)}")
-    settings = json.loads(metadata["settings"])
-    projection = Projection(tensors["mean"], tensors["components"], tensors["variances"], bool(settings["whiten"]),
-                            bool(settings["normalize"]), int(settings["samples"]))
+    try:
+        settings = json.loads(metadata["settings"])
+        whiten, normalize, samples = bool(settings["whiten"]), bool(settings["normalize"]), int(settings["samples"])
+    except (KeyError, TypeError, ValueError) as error:  # ValueError: JSONDecodeError and int()
+        raise ValueError(f"{path}: projection metadata 'settings' is missing or unreadable ({error!r}); expected "
+                         "JSON with whiten, normalize and samples (fit the projection again)") from None
+    projection = Projection(tensors["mean"], tensors["components"], tensors["variances"], whiten, normalize, samples)
     problem = _unusable(projection)
     if problem:
         raise ValueError(f"{path}: not a usable projection: {problem}")
