@@ -13,6 +13,7 @@ import pytest
 from ml_collections import ConfigDict
 from safetensors.numpy import load_file, save_file
 
+from jax_processes import jax_process_env
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.convert import main as convert_main
 from unipr3d_jax.data.salad_lists import nordland
@@ -390,3 +391,28 @@ def test_a_projection_file_without_its_settings_is_one_error_line_naming_it(tmp_
     assert result.stderr.strip().splitlines()[-1] == (
         f"error: {path}: projection metadata 'settings' is missing or unreadable (KeyError('settings')); expected "
         "JSON with whiten, normalize and samples (fit the projection again)")
+
+
+def test_a_resident_search_past_the_address_space_limit_says_what_it_needs_and_which_setting_lowers_it(tmp_path):
+    """eval.py under a real `ulimit -v`, set once the command is imported and JAX has started (its threads and pools
+    map a few GiB, which a limit set before would have to guess): 600 MiB of room for a 216 MiB database and its
+    queries."""
+    places = nordland("unused")
+    rng = np.random.default_rng(0)
+    path = tmp_path / "descriptors.npz"
+    np.savez(path, database=rng.standard_normal((len(places.database), 2048), dtype=np.float32),
+             queries=rng.standard_normal((len(places.queries), 2048), dtype=np.float32))
+    limited = ("import os, resource, runpy, sys, jax; import unipr3d_jax.eval_command; jax.devices()\n"
+               "mapped = int(open('/proc/self/statm').read().split()[0]) * os.sysconf('SC_PAGE_SIZE')\n"
+               "resource.setrlimit(resource.RLIMIT_AS, (mapped + 600 * 2 ** 20, resource.RLIM_INFINITY))\n"
+               "sys.argv = sys.argv[1:]\n"
+               "runpy.run_path(sys.argv[0], run_name='__main__')\n")
+    result = subprocess.run([sys.executable, "-c", limited, str(REPO / "eval.py"), "--config",
+                             f"{REPO / 'configs/eval.py'}:nordland", f"--config.workdir={tmp_path / 'eval'}",
+                             f"--config.descriptors={path}", "--config.search_mode=resident"],
+                            capture_output=True, text=True, env=jax_process_env(), timeout=300)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: search_mode 'resident': the database (27,592 x 2048) needs 0.21 GiB on each of 1 "
+                           "devices, over 1/3 of the ") and last.endswith(" GiB free on the fullest; use search_mode "
+                                                                          "'stream' (any size)"), last

@@ -87,11 +87,11 @@ def test_resident_search_refuses_a_database_over_the_devices_memory(monkeypatch)
     from unipr3d_jax.retrieval import memory, resident_search
 
     database = np.zeros((800, 16), np.float32)  # 100 rows of 64 bytes on each of 8 devices: 6,400 bytes a shard
-    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 12_000)  # a device with less than twice that
+    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 19_000)  # CPU devices: less than three times that
     with pytest.raises(ValueError, match=r"search_mode 'resident': the database \(800 x 16\) needs 0.00 GiB on each "
-                                         r"of 8 devices, over half of the 0.00 GiB free on the fullest; use "
+                                         r"of 8 devices, over 1/3 of the 0.00 GiB free on the fullest; use "
                                          r"search_mode 'stream'"):
         resident_search(database[:3], database, 5)
-    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 12_800)
+    monkeypatch.setattr(memory, "free_device_bytes", lambda device: 19_200)
     assert resident_search(database[:3], database, 5)[1].shape == (3, 5)
     assert memory.free_device_bytes(jax.local_devices()[0]) > 0  # the host's share on CPU

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from unipr3d_jax.retrieval.memory import check_resident_fit, device_rows_dtype
+from unipr3d_jax.cli import first_line
+from unipr3d_jax.retrieval.memory import check_resident_fit, device_rows_dtype, resident_too_big
 from unipr3d_jax.retrieval.store import read_chunks
 
 # Float32 distances of one query block to one chunk, with one working copy: the search's memory beyond the chunk.
@@ -172,16 +173,23 @@ def resident_search(queries, database, k: int, devices: Sequence | None = None, 
         rows = np.asarray(database[min(start, num_database):min(stop, num_database)], placed)
         return np.concatenate([rows, np.zeros((stop - start - len(rows), dim), placed)])
 
-    shards = jax.make_array_from_callback((shard_rows * len(devices), dim), by_rows, rows_of)
-    ranked = _resident_top_k(mesh, shard_rows, num_database, k)
     block = min(query_block, len(queries))
-    distances, indices = [], []
-    for start in range(0, len(queries), block):
-        q = queries[start:start + block]
-        d, i = ranked(jax.device_put(np.pad(q, ((0, block - len(q)), (0, 0))), NamedSharding(mesh, PartitionSpec())),
-                      shards)
-        distances.append(np.asarray(d)[:len(q)])
-        indices.append(np.asarray(i)[:len(q)])
+    try:
+        shards = jax.make_array_from_callback((shard_rows * len(devices), dim), by_rows, rows_of)
+        ranked = _resident_top_k(mesh, shard_rows, num_database, k)
+        distances, indices = [], []
+        for start in range(0, len(queries), block):
+            q = queries[start:start + block]
+            d, i = ranked(jax.device_put(np.pad(q, ((0, block - len(q)), (0, 0))),
+                                         NamedSharding(mesh, PartitionSpec())), shards)
+            distances.append(np.asarray(d)[:len(q)])
+            indices.append(np.asarray(i)[:len(q)])
+    except (MemoryError, jax.errors.JaxRuntimeError) as error:
+        if not isinstance(error, MemoryError) and "RESOURCE_EXHAUSTED" not in str(error):
+            raise
+        raise resident_too_big(shard_rows * dim * placed.itemsize, devices, database.shape,
+                               f"and the devices ran out of memory holding it and searching {block} queries at a "
+                               f"time ({first_line(error)})") from None
     return np.concatenate(distances), np.concatenate(indices).astype(np.int64)
 
 
