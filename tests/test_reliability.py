@@ -416,3 +416,53 @@ def test_a_resident_search_past_the_address_space_limit_says_what_it_needs_and_w
     assert last.startswith("error: search_mode 'resident': the database (27,592 x 2048) needs 0.21 GiB on each of 1 "
                            "devices, over 1/3 of the ") and last.endswith(" GiB free on the fullest; use search_mode "
                                                                           "'stream' (any size)"), last
+
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory, fixtures_dir):
+    """A model directory as the converter writes it now (files.json lists its files)."""
+    target = tmp_path_factory.mktemp("converted") / "model"
+    assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), str(target)]) == 0
+    return target
+
+
+def _largest_array_file(model: Path) -> Path:
+    return max((model / "variables" / "ocdbt.process_0" / "d").iterdir(), key=lambda p: p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage, problem", [
+    (Path.unlink, "missing (listed in {files}); the model directory is incomplete"),
+    (lambda p: p.write_bytes(p.read_bytes()[:1000]), "1000 bytes where {files} records "),
+    (lambda p: p.write_bytes(p.read_bytes()[:5000] + b"\x55" + p.read_bytes()[5001:]),  # decompresses without a word
+     "its sha256 differs from the one {files} records; the model directory is damaged"),
+])
+def test_a_model_directory_with_a_missing_or_damaged_array_file_is_refused_naming_it(converted, tmp_path, damage,
+                                                                                      problem):
+    import shutil
+
+    model = tmp_path / "model"
+    shutil.copytree(converted, model)
+    array_file = _largest_array_file(model)
+    damage(array_file)
+    exported = subprocess.run([sys.executable, "-m", "unipr3d_jax.export", str(model), str(tmp_path / "out"),
+                               "--format", "stablehlo", "--frames", "1", "--image-size", "56x70"],
+                              capture_output=True, text=True, env=jax_process_env(), timeout=300)
+    assert exported.returncode == 1 and not (tmp_path / "out").exists(), exported.stderr[-3000:]
+    line, = exported.stderr.splitlines()
+    assert line.startswith(f"error: {array_file}: " + problem.format(files=model / "files.json")), line
+
+
+def test_a_model_directory_of_an_earlier_format_missing_an_array_file_is_one_line_without_storage_internals(
+        tmp_path, fixtures_dir):
+    import shutil
+
+    model = tmp_path / "model"
+    shutil.copytree(fixtures_dir / "model_dir_v0" / "unipr3d_tiny", model)  # no files.json
+    _largest_array_file(model).unlink()
+    exported = subprocess.run([sys.executable, "-m", "unipr3d_jax.export", str(model), str(tmp_path / "out"),
+                               "--format", "stablehlo", "--frames", "1", "--image-size", "56x70"],
+                              capture_output=True, text=True, env=jax_process_env(), timeout=300)
+    line, = exported.stderr.splitlines()  # the log held 56,515 lines of asyncio's task reports before
+    assert exported.returncode == 1 and line.startswith(
+        f"error: {model / 'variables'}: the stored arrays cannot be read, the checkpoint is incomplete or damaged "
+        "(FAILED_PRECONDITION: Error reading ") and "TensorStore" not in line, line

@@ -23,7 +23,7 @@ from flax import traverse_util
 
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.training.step import TrainState
-from unipr3d_jax.weights.model_dir import quiet_orbax_failures
+from unipr3d_jax.weights.model_dir import quiet_orbax_failures, quiet_storage_reads, storage_reason
 
 
 class CheckpointWriteError(OSError):
@@ -112,11 +112,12 @@ class TrainCheckpoints:
         fingerprint of the frozen weights it was trained on."""
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
         try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
-                frozen=ocp.args.JsonRestore()))
+            with quiet_storage_reads():
+                restored = self._manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
+                    frozen=ocp.args.JsonRestore()))
         except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for damaged files
-            raise CheckpointReadError(f"checkpoint {step} cannot be read ({first_line(error)}) in "
+            raise CheckpointReadError(f"checkpoint {step} cannot be read ({storage_reason(error)}) in "
                                       f"{self._manager.directory}") from error
         return restored.state, restored.data, restored.frozen["fingerprint"]
 

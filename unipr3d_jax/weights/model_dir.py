@@ -3,13 +3,18 @@
     <dir>/variables/        Orbax checkpoint of the variables (per-block layout unless config says scan_layers)
     <dir>/config.json       the model config with its kind ("vggt" or "unipr3d") and `format_version`
     <dir>/provenance.json   where the weights came from (the conversion report, or the training run)
+    <dir>/files.json        every file of variables/ with its size and sha256 (format 2 on)
 
 A directory appears atomically (written beside it, then renamed). Directories written before `format_version`
-existed (with `conversion_report.json` instead of `provenance.json`) are version 0 and read the same way.
+existed (with `conversion_report.json` instead of `provenance.json`) are version 0 and read the same way, as are
+those of version 1 (without files.json). A missing, cut or changed file of variables/ is refused naming it, before any array is
+read.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -26,8 +31,8 @@ from unipr3d_jax.model import variable_shapes
 from unipr3d_jax.staging import remove_staging, staging_path
 from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
-FORMAT_VERSION = 1
-VARIABLES_DIR, CONFIG_FILE, PROVENANCE_FILE = "variables", "config.json", "provenance.json"
+FORMAT_VERSION = 2  # 2: files.json
+VARIABLES_DIR, CONFIG_FILE, PROVENANCE_FILE, FILES_FILE = "variables", "config.json", "provenance.json", "files.json"
 
 
 class ModelDirError(ValueError):
@@ -87,6 +92,7 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
         checkpointer.wait_until_finished()
         (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
         (staging / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
+        (staging / FILES_FILE).write_text(json.dumps(variables_files(staging / VARIABLES_DIR), indent=1) + "\n")
         if dst.exists():
             dst.rmdir()
         os.replace(staging, dst)
@@ -125,6 +131,72 @@ def quiet_orbax_failures() -> None:
         logger.addFilter(_FailuresOrbaxRaises())
 
 
+def variables_files(folder: Path) -> dict:
+    """{path under `folder`: {"bytes", "sha256"}} of every file in it."""
+    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": file_sha256(p)}
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _recorded_files(directory: Path) -> dict | None:
+    """files.json's record (None for a directory of a version before it)."""
+    path = directory / FILES_FILE
+    if not path.is_file():
+        if json.loads((directory / CONFIG_FILE).read_text()).get("format_version", 0) >= 2:
+            raise ModelDirError(f"{path}: missing (a model directory of format 2 lists its files there); convert or "
+                                "export the model again")
+        return None
+    try:
+        listed = json.loads(path.read_text())
+        return {name: (int(entry["bytes"]), str(entry["sha256"])) for name, entry in listed.items()}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as error:
+        raise ModelDirError(f"{path}: not a readable list of the variables' files ({error!r})") from error
+
+
+def _check_files(directory: Path, recorded: dict) -> None:
+    """Every recorded file present with its recorded size and sha256 (zstd-compressed chunks carry no checksum: a
+    changed byte can decompress to other weights without a word)."""
+    for name, (size, digest) in recorded.items():
+        path = directory / VARIABLES_DIR / name
+        if not path.is_file():
+            raise ModelDirError(f"{path}: missing (listed in {directory / FILES_FILE}); the model directory is "
+                                "incomplete: copy it again, or convert or export the model again")
+        if path.stat().st_size != size:
+            raise ModelDirError(f"{path}: {path.stat().st_size} bytes where {directory / FILES_FILE} records {size}; "
+                                "the model directory is damaged: copy it again, or convert or export the model again")
+        if file_sha256(path) != digest:
+            raise ModelDirError(f"{path}: its sha256 differs from the one {directory / FILES_FILE} records; the model "
+                                "directory is damaged: copy it again, or convert or export the model again")
+
+
+def storage_reason(error: BaseException) -> str:
+    """The first line of the innermost cause that is not TensorStore's dump of its own spec."""
+    chain = [error]
+    while chain[-1].__cause__ is not None or chain[-1].__context__ is not None:
+        chain.append(chain[-1].__cause__ or chain[-1].__context__)
+    plain = [e for e in chain if "TensorStore details" not in str(e)]
+    return first_line(plain[-1] if plain else error)
+
+
+@contextlib.contextmanager
+def quiet_storage_reads():
+    """Keeps asyncio's report of each failed read task (Orbax reads arrays in asyncio tasks; one damaged file fails
+    hundreds, each logged with its TensorStore spec) out of the log: the failure is raised, and reported once."""
+    logger = logging.getLogger("asyncio")
+    disabled, logger.disabled = logger.disabled, True
+    try:
+        yield
+    finally:
+        logger.disabled = disabled
+
+
 def is_model_dir(path: Path) -> bool:
     return path.is_dir() and (path / CONFIG_FILE).is_file() and (path / VARIABLES_DIR).is_dir()
 
@@ -135,14 +207,18 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
     if not is_model_dir(directory):
         raise ModelDirError(f"{directory}: not a model directory (expected {CONFIG_FILE} and {VARIABLES_DIR}/)")
     config = config_from_json(directory / CONFIG_FILE).replace(**runtime_changes)
+    recorded = _recorded_files(directory)  # None: a directory of a version before files.json
+    if recorded is not None:
+        _check_files(directory, recorded)
     expected = variable_shapes(config)
     checkpointer = this_process_checkpointer()
     try:
-        stored = traverse_util.flatten_dict(
-            checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
+        with quiet_storage_reads():
+            stored = traverse_util.flatten_dict(
+                checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
     except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for missing files
         raise ModelDirError(f"{directory / VARIABLES_DIR}: an incomplete or damaged Orbax checkpoint "
-                            f"({first_line(error)})") from error
+                            f"({storage_reason(error)})") from error
     stored_shapes = {path: tuple(meta.shape) for path, meta in stored.items()}
     if stored_shapes != expected:
         missing = sorted("/".join(p) for p in set(expected) - set(stored_shapes))
@@ -155,10 +231,11 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
     target = traverse_util.unflatten_dict({p: jax.ShapeDtypeStruct(s, np.float32, sharding=here)
                                            for p, s in expected.items()})
     try:
-        variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+        with quiet_storage_reads():
+            variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
     except Exception as error:  # noqa: BLE001 - as above
         raise ModelDirError(f"{directory / VARIABLES_DIR}: the stored arrays cannot be read, the checkpoint is "
-                            f"incomplete or damaged ({first_line(error)})") from error
+                            f"incomplete or damaged ({storage_reason(error)})") from error
     check_finite({"/".join(p): non_finite_count(v) for p, v in traverse_util.flatten_dict(variables).items()},
                  str(directory), allow_non_finite)
     return config, variables
