@@ -257,7 +257,8 @@ def test_a_checkpoint_the_disk_refuses_is_one_error_and_the_earlier_ones_stay(tm
 
     monkeypatch.setattr(checkpoints._manager, "save", full_disk)
     with pytest.raises(CheckpointWriteError, match=r"cannot write the checkpoint of step 2 \(\[Errno 28\] No space "
-                                                   r"left on device\); the earlier checkpoints \[1\] are intact"):
+                                                   r"left on device\); nothing of it was left behind; the earlier "
+                                                   r"checkpoints \[1\] are intact"):
         checkpoints.save(2, state, {"epoch": 0}, "sha")
     monkeypatch.undo()
     restored, data, frozen = checkpoints.restore(1, state)

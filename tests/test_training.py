@@ -302,7 +302,8 @@ def test_a_run_stopped_by_a_full_disk_resumes_exactly_after_its_workdir_moves(wo
     lines = [line for line in stderr.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
     assert full.returncode == 2 and len(lines) == 1, stderr[-3000:]  # one line: no traceback, no log
     assert lines[0].startswith(f"error: {small_disk / 'run' / 'checkpoints'}: cannot write the checkpoint of step 8 (")
-    assert lines[0].endswith("; the earlier checkpoints [4] are intact"), lines[0]
+    assert lines[0].endswith("; nothing of it was left behind; the earlier checkpoints [4] are intact"), lines[0]
+    assert _listing(small_disk / "run" / "checkpoints") == ["4"]  # nothing of the refused one left behind
     moved = tmp_path / "bigger_disk" / "run"
     shutil.copytree(small_disk / "run", moved)
     resumed = subprocess.run(_command(world, moved, 8), capture_output=True, text=True, env=RUN_ENV)

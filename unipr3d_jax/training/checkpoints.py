@@ -22,6 +22,7 @@ import orbax.checkpoint as ocp
 from flax import traverse_util
 
 from unipr3d_jax.cli import first_line
+from unipr3d_jax.staging import remove_staging
 from unipr3d_jax.training.step import TrainState
 from unipr3d_jax.weights.model_dir import quiet_orbax_failures, quiet_storage_reads, storage_reason
 
@@ -105,7 +106,17 @@ class TrainCheckpoints:
 
     def _write_error(self, step: int, error: BaseException) -> "CheckpointWriteError":
         return CheckpointWriteError(f"{self._manager.directory}: cannot write the checkpoint of step {step} "
-                                    f"({first_line(error)}); the earlier checkpoints {self.all_steps()} are intact")
+                                    f"({first_line(error)}); {self._discard_partial(step)}the earlier checkpoints "
+                                    f"{self.all_steps()} are intact")
+
+    def _discard_partial(self, step: int) -> str:
+        """Removes the temporary folder Orbax left of a failed save (process 0, which writes the folders); what
+        became of it, for the error."""
+        if jax.process_index() != 0:
+            return ""
+        left = [p for p in Path(self._manager.directory).glob(f"{step}.orbax-checkpoint-tmp*")
+                if not remove_staging(p)]
+        return f"its partial copy {left[0]} could not be removed; " if left else "nothing of it was left behind; "
 
     def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict, str]:
         """The saved state at `step` with the structure, dtypes and shardings of `like`, the data position, and the
