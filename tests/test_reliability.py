@@ -397,7 +397,8 @@ def test_a_projection_file_without_its_settings_is_one_error_line_naming_it(tmp_
 def test_a_resident_search_past_the_address_space_limit_says_what_it_needs_and_which_setting_lowers_it(tmp_path):
     """eval.py under a real `ulimit -v`, set once the command is imported and JAX has started (its threads and pools
     map a few GiB, which a limit set before would have to guess): 600 MiB of room for a 216 MiB database and its
-    queries."""
+    queries. One malloc arena: each thread's own arena reserves 64 MiB of address space, as many as threads happen
+    to start, which made the room left for the database vary from run to run."""
     places = nordland("unused")
     rng = np.random.default_rng(0)
     path = tmp_path / "descriptors.npz"
@@ -411,7 +412,7 @@ def test_a_resident_search_past_the_address_space_limit_says_what_it_needs_and_w
     result = subprocess.run([sys.executable, "-c", limited, str(REPO / "eval.py"), "--config",
                              f"{REPO / 'configs/eval.py'}:nordland", f"--config.workdir={tmp_path / 'eval'}",
                              f"--config.descriptors={path}", "--config.search_mode=resident"],
-                            capture_output=True, text=True, env=jax_process_env(), timeout=300)
+                            capture_output=True, text=True, env=jax_process_env(MALLOC_ARENA_MAX="1"), timeout=300)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith("error: search_mode 'resident': the database (27,592 x 2048) needs 0.21 GiB on each of 1 "
