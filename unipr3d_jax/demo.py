@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="rendering processes")
     args = parser.parse_args(argv)
     from unipr3d_jax import load_unipr3d
-    from unipr3d_jax.training.loop import train
+    from unipr3d_jax.training.loop import INTERRUPTED, train
     from unipr3d_jax.training.model_init import initial_model
     from unipr3d_jax.model import UniPR3D
 
@@ -99,8 +99,9 @@ def main(argv=None) -> int:
     before = recalls(UniPR3D(model_config), variables, world, size_hw, batch)
     print("[2/3] training")
     exported = Path(config.workdir) / "model"
-    if not exported.is_dir():
-        train(config)
+    if not exported.is_dir() and train(config)["status"] == INTERRUPTED:  # SIGTERM or Ctrl-C: saved, not exported
+        print(f"training interrupted; run the demo again to resume it from {config.workdir}", file=sys.stderr)
+        return 143
     print("[3/3] evaluating the trained model")
     model, variables = load_unipr3d(exported)
     after = recalls(model, variables, world, size_hw, batch)
