@@ -370,10 +370,18 @@ def test_a_command_starts_without_the_plugins_errors_where_there_is_no_accelerat
     assert result.stderr.splitlines() == ["error: config.data.root: set it to the msls dataset folder"], result.stderr
 
 
-@pytest.mark.parametrize("setting, gpu_seen, platforms",
-                         [(None, False, "cpu"), (None, True, ""), ("", False, ""), ("cpu", True, "cpu")])
-def test_the_platform_is_left_to_jax_where_it_sees_an_accelerator_or_the_user_chose(setting, gpu_seen, platforms):
+@pytest.mark.parametrize("setting, gpu_seen, other_plugin, platforms",
+                         [(None, False, False, "cpu"), (None, True, False, ""), ("", False, False, ""),
+                          ("cpu", True, False, "cpu"), (None, False, True, "")])
+def test_the_platform_is_left_to_jax_where_it_sees_an_accelerator_or_the_user_chose(tmp_path, setting, gpu_seen,
+                                                                                    other_plugin, platforms):
+    """JAX's probes stand in for a GPU; a plugin of another vendor (a namespace module of jax_plugins, as Metal's)
+    is one whose hardware they cannot see."""
     env = _without_platforms() if setting is None else dict(os.environ, JAX_PLATFORMS=setting)
+    if other_plugin:
+        (tmp_path / "jax_plugins" / "metal_plugin").mkdir(parents=True)
+        (tmp_path / "jax_plugins" / "metal_plugin" / "__init__.py").write_text("")
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tmp_path), env.get("PYTHONPATH")]))
     probe = ("import jax; from jax._src import hardware_utils; "
              f"hardware_utils.has_visible_nvidia_gpu = lambda: {gpu_seen}; "
              "import unipr3d_jax; print(repr(jax.config.jax_platforms or ''))")
