@@ -238,7 +238,7 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     out = tmp_path / "plan.json"
     command = [sys.executable, "-m", "unipr3d_jax.plan", "--config", "eval", f"--config.checkpoint={tmp_path}",
                "--config.sequence_length=2", "--config.image_size=(56, 70)"]
-    run = subprocess.run(command + ["--target", "h100:1", "--batch-size", "3", "--json", str(out)],
+    run = subprocess.run(command + ["--target", "h100:1", "--batch-size", "3", "--json", str(out), "--breakdown"],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     row = next(line for line in run.stdout.splitlines() if line.startswith("eval eval_forward"))
@@ -248,6 +248,12 @@ def test_command_prints_the_table_and_writes_json(tmp_path):
     verdict, = result["verdicts"]
     assert verdict["fits"] and verdict["devices"] == 1 and verdict["images_per_batch"] == 6
     assert result["machine"]["versions"]["jax-cuda12-plugin"] and verdict["mfu"] is None  # no estimate on GPU
+    # The roofline's: every instruction with the cuDNN kernels costed, its categories adding up to it.
+    assert verdict["roofline_seconds"] > 0 and 0 < verdict["roofline_mfu"] < 1
+    assert math.isclose(sum(verdict["breakdown"].values()), verdict["roofline_seconds"], rel_tol=1e-9)
+    assert verdict["breakdown"]["attention kernels"] > 0 and len(verdict["costliest"]) == 10
+    assert all(c["op_name"].startswith("jit(apply)/") for c in verdict["costliest"])
+    assert f"  roofline {verdict['roofline_seconds'] * 1e3:.4g} ms: matmuls " in run.stdout
     with_xla = build(_tiny_eval(tmp_path, sequence_length=2, image_size=(56, 70), attention_implementation="xla"),
                      resolve("h100:1").devices, 3)
     assert verdict["flops"] == compiled_module.program_flops(with_xla.function.lower(*with_xla.args)) > 0

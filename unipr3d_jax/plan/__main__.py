@@ -4,7 +4,8 @@
 Builds the program the run would build (a training recipe's train step, or eval's forward pass) through the same
 functions train.py and eval.py use, with abstract weights and inputs, compiles it with XLA's own compiler for the
 target's chips on this machine (no accelerator needed) and prints per device the memory it needs against what the
-device has, whether it fits, the FLOPs and, on TPU, the compiler's estimate of the step time and the MFU it implies.
+device has, whether it fits, the FLOPs, on TPU the compiler's estimate of the step time and the MFU it implies, and on
+every platform a roofline estimate of every instruction with the fused kernels costed (`--breakdown` splits it).
 `--find-batch` searches for the largest batch that fits by compiling; `--json` writes the verdicts. Settings are
 overridden as on the run's command line (`--config.model.backbone.attention_implementation=splash`).
 
@@ -30,6 +31,8 @@ _TARGET = flags.DEFINE_multi_string("target", None, "v5e:2x4, v5p:2x2x1, h100:8,
 _BATCH = flags.DEFINE_integer("batch-size", None, "global batch to compile (default: the config's)", lower_bound=1)
 _FIND = flags.DEFINE_boolean("find-batch", False, "also search for the largest batch that fits, by compiling")
 _JSON = flags.DEFINE_string("json", "", "write the verdicts here (JSON)")
+_BREAKDOWN = flags.DEFINE_boolean("breakdown", False, "also print the roofline estimate by category and its ten "
+                                  "costliest instructions (always in the JSON)")
 
 
 def main(argv) -> int:
@@ -44,7 +47,7 @@ def main(argv) -> int:
     try:
         if _JSON.value:
             check_json_destination(_JSON.value)
-        result = plan(_CONFIG.value, config_name, _TARGET.value, _BATCH.value, _FIND.value)
+        result = plan(_CONFIG.value, config_name, _TARGET.value, _BATCH.value, _FIND.value, _BREAKDOWN.value)
     except (ValueError, RuntimeError) as error:  # a target, a setting, a program the compiler refuses
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -12,6 +12,7 @@ from fractions import Fraction
 
 import jax
 
+from unipr3d_jax.plan import roofline
 from unipr3d_jax.plan.programs import Program, build, is_training_config
 from unipr3d_jax.plan.targets import Target
 
@@ -43,6 +44,9 @@ class Verdict:
     usable_bytes: int = 0
     flops: float | None = None  # one run of the program, all devices (`program_flops`)
     estimated_seconds: float | None = None  # TPU: the compiler's own estimate of one run of the program
+    roofline_seconds: float | None = None  # `roofline.estimate` of one run: every instruction, every kernel costed
+    breakdown: dict | None = None  # the roofline's seconds by category (roofline.CATEGORIES), adding up to it
+    costliest: tuple[dict, ...] = ()  # its ten costliest instructions: name, category, seconds, runs, op_name
     fused_calls: tuple[str, ...] = ()  # the cuDNN / splash custom calls in the compiled program
     message: str = ""  # the compiler's words when it does not fit
 
@@ -74,11 +78,16 @@ def compile_for(target: Target, program: Program) -> Verdict:
     estimate = (compiled.cost_analysis() or {}).get("optimal_seconds")  # TPU only
     if estimate is not None and not estimate > 0:  # libtpu answers negative times for some full-size programs
         estimate = None
+    text = compiled.as_text()
+    costs = roofline.estimate(text, roofline.chip(target))
     return Verdict(**base, compile_seconds=seconds, fits=total <= target.usable_bytes,
                    argument_bytes=memory.argument_size_in_bytes, output_bytes=memory.output_size_in_bytes,
                    alias_bytes=memory.alias_size_in_bytes, temp_bytes=memory.temp_size_in_bytes, total_bytes=total,
                    flops=program_flops(lowered), estimated_seconds=estimate,
-                   fused_calls=fused_calls(compiled.as_text()))
+                   roofline_seconds=sum(c.seconds for c in costs), breakdown=roofline.breakdown(costs),
+                   costliest=tuple(dict(name=c.name, category=c.category, seconds=c.seconds, runs=c.runs,
+                                        op_name=c.op_name) for c in roofline.costliest(costs)),
+                   fused_calls=fused_calls(text))
 
 
 @contextlib.contextmanager

@@ -22,9 +22,11 @@ from unipr3d_jax.plan.targets import Target, resolve
 GIB = 2 ** 30
 
 
-def plan(config, config_name: str, target_names, batch_size: int | None, search: bool) -> dict:
+def plan(config, config_name: str, target_names, batch_size: int | None, search: bool,
+         show_breakdown: bool = False) -> dict:
     """Compiles the config's program for every target (and searches the largest batch with `search`), printing
-    each verdict as it comes; the whole result for `write_json`."""
+    each verdict as it comes (with the roofline's breakdown when `show_breakdown`); the whole result for
+    `write_json`."""
     rows, largest = [], {}
     targets = [resolve(name) for name in target_names]  # every name and setting checked before minutes of compiling
     for target in targets:
@@ -42,8 +44,11 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
             same_with_xla = build(with_attention(config, "xla"), target.devices, verdict.batch_size)
             verdict = dataclasses.replace(verdict, flops=program_flops(same_with_xla.function.lower(
                 *same_with_xla.args)))
-        rows.append(dict(dataclasses.asdict(verdict), config=config_name, mfu=mfu(verdict, target)))
+        rows.append(dict(dataclasses.asdict(verdict), config=config_name, mfu=mfu(verdict, target),
+                         roofline_mfu=roofline_mfu(verdict, target)))
         print(table_row(config_name, verdict, target), flush=True)
+        if show_breakdown:
+            print(breakdown_lines(verdict), flush=True)
         if search:
             found, tried = find_batch(config, target, verdict.batch_size, known=(verdict,),
                                       on_verdict=lambda v, t=target: print(table_row(config_name, v, t), flush=True))
@@ -72,6 +77,32 @@ def mfu(verdict: Verdict, target: Target) -> float | None:
     return verdict.flops / verdict.devices / verdict.estimated_seconds / peak
 
 
+def roofline_mfu(verdict: Verdict, target: Target) -> float | None:
+    """The program's FLOPs per device over the roofline estimate, as a fraction of the chip's peak for its compute
+    dtype: an upper bound on its MFU, on every platform and with the fused kernels costed."""
+    dtype = "float32" if verdict.compute_dtype == "float32" and "float32" in target.peak_flops else "bfloat16"
+    if not verdict.flops or not verdict.roofline_seconds:
+        return None
+    return verdict.flops / verdict.devices / verdict.roofline_seconds / target.peak_flops[dtype]
+
+
+def breakdown_lines(verdict: Verdict) -> str:
+    """The roofline estimate by category, with shares, and its ten costliest instructions with what they are in
+    the model."""
+    if not verdict.breakdown:
+        return "  (no breakdown: the program did not compile)"
+    total = verdict.roofline_seconds
+    lines = [f"  roofline {_ms(total)}: " + ", ".join(
+        f"{category} {_ms(seconds)} ({seconds / total:.0%})" for category, seconds in verdict.breakdown.items())]
+    lines += [f"  {_ms(c['seconds']):>12}  {c['category']:<20} x{c['runs']:<4} {c['name']}  {c['op_name']}"
+              for c in verdict.costliest]
+    return "\n".join(lines)
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.4g} ms"
+
+
 def uses_fused_kernel(verdict: Verdict) -> bool:
     """Whether the program holds a fused attention kernel: one found in the compiled program, or one set explicitly
     (a program that ran out of memory has no compiled text to look in)."""
@@ -79,7 +110,7 @@ def uses_fused_kernel(verdict: Verdict) -> bool:
 
 
 COLUMNS = ("program", "target", "batch", "dtype", "attention", "args GiB", "temp GiB", "total GiB", "usable GiB",
-           "fits", "TFLOP/step", "est. s", "MFU bound", "compile s")
+           "fits", "TFLOP/step", "est. s", "MFU bound", "roofline s", "roofline MFU", "compile s")
 
 
 def header() -> str:
@@ -90,14 +121,16 @@ def table_row(config_name: str, v: Verdict, target: Target) -> str:
     def gib(x):
         return "-" if x is None else f"{x / GIB:.2f}"
 
-    bound = mfu(v, target)
+    bound, roof = mfu(v, target), roofline_mfu(v, target)
     cells = (f"{config_name} {v.program}", v.target, str(v.batch_size), v.compute_dtype,
              v.attention + (f" [{', '.join(v.fused_calls)}]" if v.fused_calls else ""),
              gib(v.argument_bytes), gib(v.temp_bytes), gib(v.total_bytes), gib(v.usable_bytes),
              "yes" if v.fits else ("no (compiler)" if v.message else "no"),
              "-" if v.flops is None else f"{v.flops / 1e12:.2f}",
              "-" if v.estimated_seconds is None else f"{v.estimated_seconds:.3f}",
-             "-" if bound is None else f"{bound:.0%}", f"{v.compile_seconds:.0f}")
+             "-" if bound is None else f"{bound:.0%}",
+             "-" if v.roofline_seconds is None else f"{v.roofline_seconds:.3f}",
+             "-" if roof is None else f"{roof:.0%}", f"{v.compile_seconds:.0f}")
     return " | ".join(cells)
 
 

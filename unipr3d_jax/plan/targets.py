@@ -36,6 +36,8 @@ class Target:
     memory_bytes: int  # per device
     usable_bytes: int  # what a run's arrays may take of it (GPU: JAX's memory fraction)
     peak_flops: dict  # dtype -> FLOP/s per device
+    memory_bandwidth: float  # bytes/s per device
+    interconnect_bandwidth: float  # bytes/s from each device to the others, one way
     source: str
     compiler_options: tuple = ()  # (XLA option, value) pairs the planner compiles with
 
@@ -95,7 +97,7 @@ def _tpu(name: str, chip: dict) -> Target:
     except Exception as error:  # libtpu's message says what it could not build
         raise TargetError(f"--target {name}: libtpu has no such topology: {_first_line(error)}") from None
     return Target(name, "tpu", chip["chip"], devices, chip["memory_bytes"], chip["memory_bytes"],
-                  chip["peak_flops"], chip["source"])
+                  chip["peak_flops"], chip["memory_bandwidth"], chip["interconnect_bandwidth"], chip["source"])
 
 
 def _smaller_than_a_host(name: str) -> dict:
@@ -120,7 +122,8 @@ def _gpu(name: str, key: str, gpu: dict, count: int) -> Target:
     except Exception as error:
         raise TargetError(f"--target {name}: the CUDA plugin could not describe it: {_first_line(error)}") from None
     return Target(name, "gpu", gpu["chip"], tuple(topology.devices), memory, int(memory * fraction),
-                  gpu["peak_flops"], gpu["source"], GPU_COMPILE_ONLY_OPTIONS)
+                  gpu["peak_flops"], gpu["device"]["memory_bandwidth"], gpu["interconnect_bandwidth"], gpu["source"],
+                  GPU_COMPILE_ONLY_OPTIONS)
 
 
 # What every NVIDIA GPU since Volta shares, and the lowest cuDNN the CUDA plugin accepts (the plan-gpu extra's floor).

@@ -1,0 +1,123 @@
+"""The planner's roofline estimate (unipr3d_jax.plan.roofline) on small programs compiled by XLA's own GPU and TPU
+compilers: each instruction's FLOPs and bytes against hand-computed ones, the fused attention kernels costed from
+their shapes, loops counted as often as they run, the breakdown adding up to the estimate, and the estimate beside
+libtpu's own for programs without kernels."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import pytest
+from jax.sharding import SingleDeviceSharding
+
+from unipr3d_jax.plan import roofline
+from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, compiler_installed, resolve
+
+needs_tpu = pytest.mark.skipif(not compiler_installed("tpu"),
+                               reason=f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
+needs_gpu = pytest.mark.skipif(not compiler_installed("gpu"),
+                               reason=f"XLA's GPU compiler is not installed: pip install 'unipr3d-jax[{GPU_EXTRA}]'")
+BF16 = 2  # bytes
+
+
+def _compiled(target_name: str, function, *shapes):
+    target = resolve(target_name)
+    here = SingleDeviceSharding(target.devices[0])
+    args = [jax.ShapeDtypeStruct(shape, dtype, sharding=here) for shape, dtype in shapes]
+    return target, jax.jit(function).lower(*args).compile(dict(target.compiler_options))
+
+
+def _costs(target, compiled):
+    return roofline.estimate(compiled.as_text(), roofline.chip(target))
+
+
+@needs_gpu
+def test_a_matmul_and_an_elementwise_fusion_cost_their_hand_computed_rooflines():
+    m, k, n = 256, 512, 1024
+    target, compiled = _compiled("h100:1", lambda a, b, c: jnp.tanh(a @ b) * 2 + c,
+                                 ((m, k), jnp.bfloat16), ((k, n), jnp.bfloat16), ((m, n), jnp.bfloat16))
+    chip = roofline.chip(target)
+    costs = _costs(target, compiled)
+    matmul, = [c for c in costs if c.category == roofline.MATMUL]
+    assert matmul.flops == 2 * m * k * n and matmul.bytes == (m * k + k * n + m * n) * BF16
+    assert matmul.seconds == max(matmul.flops / 9.89e14, matmul.bytes / chip.memory_bandwidth)
+    fusion, = [c for c in costs if c.category == roofline.FUSION]
+    assert fusion.flops == 0 and fusion.bytes == 3 * m * n * BF16  # the product and c in, the result out
+    assert fusion.seconds == fusion.bytes / chip.memory_bandwidth
+    assert matmul.op_name.endswith("/dot_general") and fusion.op_name.endswith("/add")  # XLA's op metadata
+
+
+@needs_gpu
+def test_a_cudnn_attention_call_costs_its_matmuls_from_its_shapes_forward_and_backward():
+    batch, tokens, heads, head_dim = 2, 256, 4, 64
+    q = ((batch, tokens, heads, head_dim), jnp.bfloat16)
+
+    def attention(q, k, v):
+        return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+
+    def gradient(q, k, v):
+        return jax.grad(lambda q: attention(q, k, v).astype(jnp.float32).sum())(q)
+
+    one_matmul = 2 * batch * heads * tokens * tokens * head_dim
+    array = batch * tokens * heads * head_dim * BF16
+    target, compiled = _compiled("h100:1", attention, q, q, q)
+    kernel, = [c for c in _costs(target, compiled) if c.category == roofline.ATTENTION]
+    assert kernel.flops == 2 * one_matmul and kernel.bytes == 4 * array  # q, k, v in, o out
+    assert kernel.seconds == max(kernel.flops / 9.89e14, kernel.bytes / roofline.chip(target).memory_bandwidth)
+    target, compiled = _compiled("h100:1", gradient, q, q, q)
+    forward, backward = sorted((c for c in _costs(target, compiled) if c.category == roofline.ATTENTION),
+                               key=lambda c: c.flops)
+    assert forward.flops == 2 * one_matmul and backward.flops == 5 * one_matmul
+
+
+@needs_gpu
+def test_a_loop_counts_each_run_and_reads_its_slice_of_the_stacked_weights():
+    layers, width = 6, 128
+
+    def stacked(x, w):
+        return jax.lax.scan(lambda carry, layer: (jnp.tanh(carry @ layer), None), x, w)[0]
+
+    target, compiled = _compiled("h100:1", stacked, ((width, width), jnp.float32),
+                                 ((layers, width, width), jnp.float32))
+    costs = _costs(target, compiled)
+    matmul, = [c for c in costs if c.category == roofline.MATMUL]
+    assert matmul.runs == layers and matmul.flops == 2 * width ** 3
+    assert matmul.seconds == layers * max(matmul.flops / 4.947e14,
+                                          matmul.bytes / roofline.chip(target).memory_bandwidth)
+    assert max(c.bytes for c in costs if c.runs == layers) < layers * width * width * 4  # a slice, not the stack
+    shares = roofline.breakdown(costs)
+    assert list(shares) == list(roofline.CATEGORIES)
+    assert math.isclose(sum(shares.values()), sum(c.seconds for c in costs), rel_tol=1e-12)
+    assert roofline.costliest(costs, 1)[0].seconds == max(c.seconds for c in costs)
+
+
+@needs_tpu
+@pytest.mark.parametrize("function, shapes", [
+    (lambda a, b, c: jnp.tanh(a @ b) * 2 + c, [((2048, 2048), jnp.bfloat16)] * 3),
+    (lambda a, c: jnp.exp(a) * c + 1, [((1 << 24,), jnp.float32)] * 2),
+])
+def test_on_tpu_without_kernels_the_estimate_is_within_30_percent_under_libtpus(function, shapes):
+    """libtpu's roofline takes about 90 % of the datasheet's memory bandwidth (737 of 819 GB/s on v5e) and adds a
+    little per instruction: ours is 7 to 25 % lower on these programs."""
+    target, compiled = _compiled("v5e:1x1", function, *shapes)
+    ours = sum(c.seconds for c in _costs(target, compiled))
+    theirs = compiled.cost_analysis()["optimal_seconds"]
+    assert 0.7 * theirs <= ours <= theirs, (ours, theirs)
+
+
+@needs_tpu
+def test_a_splash_call_costs_its_padded_tokens_and_a_head_dim_of_the_mxus_width():
+    """1,041 tokens run as 1,152 (the kernel's blocks of 128), head_dim 64 as 128 (the MXU's lanes); the gradient of
+    the queries alone runs the forward kernel (with residuals) and the dq kernel (three matmuls)."""
+    from unipr3d_jax.attention import splash_attention
+
+    def gradient(q, k, v):
+        return jax.grad(lambda q: splash_attention(q, k, v).astype(jnp.float32).sum())(q)
+
+    q = ((2, 1041, 4, 64), jnp.bfloat16)
+    with jax.default_matmul_precision("default"):  # the suite's "highest" has no bfloat16 kernel
+        target, compiled = _compiled("v5e:1x1", gradient, q, q, q)
+    kernels = {c.name.split("_segmented")[0]: c.flops for c in _costs(target, compiled)
+               if c.category == roofline.ATTENTION}
+    one_matmul = 2 * 2 * 4 * 1152 * 1152 * 128
+    assert kernels == {"splash_mha_fwd": 2 * one_matmul, "splash_mha_dq": 3 * one_matmul}
