@@ -102,6 +102,8 @@ def run_case(config: str, target: str, batch: int | None, settings: tuple, searc
             "usable_gib": verdict["usable_bytes"] / GIB, "fits": verdict["fits"], "searched": search,
             "largest_batch": found, "tflop_per_step": None if verdict["flops"] is None else verdict["flops"] / 1e12,
             "estimated_s": verdict["estimated_seconds"], "mfu_bound": verdict["mfu"],
+            "roofline_s": verdict["roofline_seconds"], "roofline_mfu": verdict["roofline_mfu"],
+            "breakdown_s": verdict["breakdown"],
             "compile_s": verdict["compile_seconds"], "compiler_message": verdict["message"],
             "jax": versions.get("jax"), "libtpu": versions.get("libtpu"),
             "cuda_plugin": versions.get("jax-cuda12-plugin"), "date": result["date"]}
@@ -130,7 +132,7 @@ def main() -> int:
     order = [case_name(c, t, s) for c, t, _, s, _ in CASES]
     rows = sorted(kept.values(), key=lambda r: order.index(r["case"]) if r["case"] in order else len(order))
     report("plan", rows, ["case", "batch", "total_gib", "usable_gib", "fits", "largest_batch", "tflop_per_step",
-                          "estimated_s", "mfu_bound", "compile_s", "error"])
+                          "estimated_s", "mfu_bound", "roofline_s", "roofline_mfu", "compile_s", "error"])
     return 0
 
 

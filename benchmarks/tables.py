@@ -58,7 +58,7 @@ def _plan_program(r: dict) -> str:
 
 def _plan_cells(r: dict) -> list[str]:
     if "error" in r:
-        return ["-"] * 11 + [f"does not compile: {r['error']}"]
+        return ["-"] * 13 + [f"does not compile: {r['error']}"]
     kernel = {"xla": "XLA"}.get(r["attention"], r["attention"])
     if r["attention"] == "default":  # named by the kernel found in the compiled program
         calls = " ".join(r["fused_calls"])
@@ -72,6 +72,8 @@ def _plan_cells(r: dict) -> list[str]:
             largest, "-" if r["tflop_per_step"] is None else f"{r['tflop_per_step']:,.1f}",
             *(["-", "-"] if not (r["estimated_s"] or 0) > 0 else  # libtpu's negative times are no estimate
               [ms(1000 * r["estimated_s"]), "-" if r["mfu_bound"] is None else percent(r["mfu_bound"])]),
+            *(["-", "-"] if r.get("roofline_s") is None else  # rows recorded before the planner's roofline
+              [ms(1000 * r["roofline_s"]), "-" if r["roofline_mfu"] is None else percent(r["roofline_mfu"])]),
             seconds(r["compile_s"])]
 
 
@@ -170,7 +172,7 @@ TABLES = {
                         "-" if r.get("relative") is None else f"{r['relative']:.2f}"])),
     "plan": (["plan"], [
         "program", "target", "batch", "compute", "attention", "remat", "memory per device", "usable", "fits",
-        "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "compile"],
+        "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "roofline", "roofline MFU", "compile"],
         each(lambda r: [_plan_program(r), r["target"], *_plan_cells(r)])),
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
                    each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
