@@ -291,7 +291,7 @@ class _Estimator:
         flops, dtype = 0.0, "bf16"
         for instruction in instructions:
             if instruction.opcode in ("dot", "convolution"):
-                category, more, _ = self._compute(instruction, shapes)
+                _, more, _ = self._compute(instruction, shapes)
                 flops, dtype = flops + more, _matmul_dtype(instruction, shapes)
             elif instruction.opcode == "fusion":
                 more, inner = self._fused_matmul_flops(_attribute(instruction, "calls").lstrip("%"))

@@ -7,14 +7,13 @@
 
 A directory appears atomically (written beside it, then renamed). Directories written before `format_version`
 existed (with `conversion_report.json` instead of `provenance.json`) are version 0 and read the same way, as are
-those of version 1 (without files.json). A missing, cut or changed file of variables/ is refused naming it, before any array is
-read.
+those of version 1 (without files.json). A missing, cut or changed file of variables/ is refused naming it, before
+any array is read.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import os
@@ -28,6 +27,7 @@ from flax import traverse_util
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
 from unipr3d_jax.model import variable_shapes
+from unipr3d_jax.provenance import content_digest
 from unipr3d_jax.staging import remove_staging, staging_path
 from unipr3d_jax.weights.finite import check_finite, non_finite_count
 
@@ -133,16 +133,8 @@ def quiet_orbax_failures() -> None:
 
 def variables_files(folder: Path) -> dict:
     """{path under `folder`: {"bytes", "sha256"}} of every file in it."""
-    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": file_sha256(p)}
+    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": content_digest(p)}
             for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _recorded_files(directory: Path) -> dict | None:
@@ -171,7 +163,7 @@ def _check_files(directory: Path, recorded: dict) -> None:
         if path.stat().st_size != size:
             raise ModelDirError(f"{path}: {path.stat().st_size} bytes where {directory / FILES_FILE} records {size}; "
                                 "the model directory is damaged: copy it again, or convert or export the model again")
-        if file_sha256(path) != digest:
+        if content_digest(path) != digest:
             raise ModelDirError(f"{path}: its sha256 differs from the one {directory / FILES_FILE} records; the model "
                                 "directory is damaged: copy it again, or convert or export the model again")
 
