@@ -59,9 +59,7 @@ class LoRADense(nn.Module):
                                                                                (x.shape[-1], rank))).value
         lora_b = self.variable(LORA_COLLECTION, "lora_B", lambda: jnp.zeros((rank, self.features))).value
         h = nn.Dropout(self.lora.dropout)(x, deterministic=deterministic)
-        # Scaled on the small (rank, features) factor, not on the output: the sum then folds into the base matmul
-        # (cuBLAS's beta=1 on GPU) instead of taking another pass over the output (benchmarks/README.md, roofline).
-        return y + jnp.dot(jnp.dot(h, lora_a.astype(self.dtype)), (lora_b * self.lora.scaling).astype(self.dtype))
+        return y + jnp.dot(jnp.dot(h, lora_a.astype(self.dtype)), lora_b.astype(self.dtype)) * self.lora.scaling
 
 
 def lora_is_active(module: nn.Module, rank: int) -> bool:
