@@ -19,6 +19,7 @@ from common import cost_and_memory, report, time_compiled
 from unipr3d_jax import HeadConfig, UniPR3DConfig, init_unipr3d, preset
 from unipr3d_jax.cli import image_size
 from unipr3d_jax.config import PRESETS
+from unipr3d_jax.model import inference_form
 
 
 def main() -> None:
@@ -37,7 +38,7 @@ def main() -> None:
     implementation = None if args.attention == "default" else args.attention
     config = UniPR3DConfig(preset(args.preset, lora_rank=args.lora_rank, compute_dtype=args.dtype,
                                   attention_implementation=implementation), HeadConfig())
-    model, variables = init_unipr3d(config, jax.random.key(0))
+    model, variables = inference_form(*init_unipr3d(config, jax.random.key(0)))  # as the Describer runs it
     images = jax.random.uniform(jax.random.key(1), (args.batch_size, args.frames, height, width, 3), jnp.float32)
     compiled, compile_s, times = time_compiled(model.apply, (variables, images), args.repeats)
     latency = statistics.median(times)

@@ -66,6 +66,19 @@ def test_single_images_on_eight_devices_equal_one_device(model_and_variables):
     assert eight.programs["forward"]._cache_size() == 1
 
 
+def test_a_model_with_adapters_describes_with_them_folded_into_its_kernels():
+    """The Describer runs `model.inference_form`: no adapter matmuls, the descriptors of the model with them."""
+    model, variables = init_unipr3d(tiny_unipr3d(lora_rank=4), jax.random.key(1))
+    variables["lora"] = jax.tree.map(lambda x: x + 0.05, variables["lora"])  # lora_B starts at zero
+    frames = Frames(3)
+    items = [(k,) for k in frames.frames]
+    describer = Describer(model, variables, make_mesh(1, jax.devices()[:1]), batch_size=3)
+    assert "lora" not in describer.variables and describer.model.config.backbone.lora_rank == 0
+    direct = _direct(model, variables, frames, items)
+    assert np.abs(direct - _direct(model, {"params": variables["params"]}, frames, items)).max() > 1e-3
+    np.testing.assert_allclose(describer(items, frames), direct, atol=1e-5, rtol=0)
+
+
 def test_each_batch_is_dispatched_before_the_one_before_it_is_gathered(model_and_variables, monkeypatch):
     model, variables = model_and_variables
     frames = Frames(7)

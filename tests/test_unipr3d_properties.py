@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from unipr3d_jax import init_unipr3d, merge_lora, tiny_unipr3d
+from unipr3d_jax.model import inference_form
 from unipr3d_jax.heads import SaladHead
 
 CONFIG = tiny_unipr3d()
@@ -93,6 +94,18 @@ def test_lora_merge_gives_the_same_descriptor(model_and_variables):
     assert np.abs(without - apply(variables, images)).max() > 1e-3
     with pytest.raises(ValueError, match="nothing to merge"):
         merge_lora(model, merged)
+
+
+def test_the_inference_form_folds_the_adapters_and_describes_the_same(model_and_variables):
+    """What the Describer runs: no adapters left, the same descriptors; a model without adapters is kept as it is."""
+    model, variables = model_and_variables
+    described_model, described = inference_form(model, variables)
+    assert "lora" not in described and described_model.config.backbone.lora_rank == 0
+    assert described_model.config.replace(lora_rank=model.config.backbone.lora_rank) == model.config
+    images = _images(2, 2, seed=6)
+    np.testing.assert_allclose(jax.jit(described_model.apply)(described, images),
+                               jax.jit(model.apply)(variables, images), atol=1e-5)
+    assert inference_form(described_model, described) == (described_model, described)
 
 
 @pytest.mark.slow

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from unipr3d_jax.backbone import encode_frames
 from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD, to_iterator
+from unipr3d_jax.model import inference_form
 from unipr3d_jax.pass_progress import PassProgress, agreed_start
 from unipr3d_jax.retrieval import DescriptorStore
 from unipr3d_jax.retrieval.projection import Projection
@@ -163,6 +164,7 @@ def compiled_programs(model, mesh) -> dict:
 
 class Describer:
     """Descriptors (N, D) of items with one model, on every device of `mesh` (default: all devices, data axis).
+    It runs the model in its `model.inference_form` (LoRA adapters folded into the kernels).
 
     `batch_size` items run at a time, rounded up to a multiple of the data axis. The variables are laid out on the
     mesh (replicated, or split over its model axis). With `projection` (`retrieval.projection`), the descriptors
@@ -179,6 +181,7 @@ class Describer:
         if projection is not None and projection.input_dim != model.config.descriptor_dim:
             raise ValueError(f"the projection takes {projection.input_dim}-dimensional descriptors; the model makes "
                              f"{model.config.descriptor_dim}")
+        model, variables = inference_form(model, variables)
         self.model, self.workers, self.read_ahead, self.projection = model, workers, read_ahead, projection
         self.stall_timeout = stall_timeout
         self.stall_setting = stall_setting

@@ -82,7 +82,9 @@ def fold_adapters(variables: dict, scaling: float) -> dict:
         kernel_path = path + ("kernel",)
         if kernel_path not in params or path + ("lora_A",) not in adapters or path + ("lora_B",) not in adapters:
             raise ValueError(f"adapter {'/'.join(path)} has no matching base kernel or is missing lora_A/lora_B")
-        delta = adapters[path + ("lora_A",)] @ adapters[path + ("lora_B",)]
+        # Full float32 products wherever the arrays are (a TPU's default precision would round them to bfloat16)
+        delta = jnp.matmul(adapters[path + ("lora_A",)], adapters[path + ("lora_B",)],
+                           precision=jax.lax.Precision.HIGHEST)
         params[kernel_path] = params[kernel_path] + delta * scaling
     merged = {k: v for k, v in variables.items() if k != LORA_COLLECTION}
     merged["params"] = traverse_util.unflatten_dict(params)

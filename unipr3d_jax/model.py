@@ -126,3 +126,12 @@ def merge_lora(model: UniPR3D, variables: dict) -> dict:
     if lora is None:
         raise ValueError("the model has no LoRA adapters (lora_rank=0); nothing to merge")
     return fold_adapters(variables, lora.scaling)
+
+
+def inference_form(model: UniPR3D, variables: dict) -> tuple[UniPR3D, dict]:
+    """The model and variables that describe places: a model's LoRA adapters folded into their base kernels (what
+    loralib's eval mode computes), so that a forward pass has no adapter matmuls and no adapter-sized activations
+    to write; a model without adapters as it is."""
+    if model.config.backbone.lora is None:
+        return model, variables
+    return UniPR3D(model.config.replace(lora_rank=0)), merge_lora(model, variables)
