@@ -94,8 +94,10 @@ def test_eval_forward_on_tpu_falls_back_to_xla_under_highest_with_a_warning_and_
     saying so once; libtpu's estimate gives an MFU bound."""
     monkeypatch.setattr(attention, "_warned", set())
     target = resolve("v5e:1x1")
-    small = compile_for(target, build(_tiny_eval(tmp_path), target.devices, 1))
+    config = _tiny_eval(tmp_path)
+    small = report.counted(config, target, compile_for(target, build(config, target.devices, 1)))
     assert small.fits and small.compute_dtype == "bfloat16"  # eval's default off CPU
+    assert small.model_flops == small.flops  # a forward pass recomputes nothing
     assert small.fused_calls == () and small.attention == "default"
     assert [record.getMessage().split(",")[0] for record in caplog.records] == [
         "attention on tpu: XLA's attention instead of splash"] and "'highest'" in caplog.text
@@ -230,6 +232,29 @@ def test_targets_are_refused_by_name():
 
 @pytest.mark.slow
 @needs_gpu
+def test_a_train_steps_flops_are_counted_whole_and_its_model_flops_leave_the_recomputation_out():
+    """A scanned step with a fused kernel: its FLOPs are those of the same step unrolled with XLA's attention (the
+    loop's body counts once, the kernel not at all), and its model FLOPs those of that step without
+    rematerialisation (every block is recomputed on GPU by default)."""
+    target = resolve("h100:1")
+
+    def lowered_flops(**changes):
+        program = build(_recipe("configs/seq5.py:tiny", **changes), target.devices, 2)
+        return compiled_module.program_flops(program.function.lower(*program.args))
+
+    scanned = {"model.backbone.scan_layers": True}
+    as_compiled = Verdict(program="train_step", target=target.name, devices=1, batch_size=2, images_per_batch=8,
+                          compute_dtype="bfloat16", attention="cudnn", compile_seconds=0.0, fits=True,
+                          flops=lowered_flops(**scanned), fused_calls=("__cudnn$fmhaSoftmax",))
+    verdict = report.counted(_recipe("configs/seq5.py:tiny", **scanned), target, as_compiled)
+    unrolled = lowered_flops(**{"model.backbone.attention_implementation": "xla"})
+    assert verdict.flops == unrolled > 1.5 * as_compiled.flops  # the tiny model's two layer pairs
+    assert verdict.model_flops == lowered_flops(**{"model.backbone.attention_implementation": "xla",
+                                                   "model.backbone.remat": "none"}) < 0.9 * unrolled
+
+
+@pytest.mark.slow
+@needs_gpu
 def test_command_prints_the_table_and_writes_json(tmp_path):
     """The command end to end: eval's forward for the tiny model on one H100, cuDNN's attention where it is unset
     (no warning), its row on stdout and in the JSON, its FLOPs those of the same program with XLA's attention
@@ -303,3 +328,32 @@ def test_find_batch_says_when_it_stopped_at_its_ceiling_and_not_otherwise(monkey
     assert result["largest_batch"]["fake:4"] | {"tried": None} == {"largest_batch": 44, "at_search_ceiling": False,
                                                                    "tried": None}
     assert capsys.readouterr().err.splitlines()[-1] == "eval on fake:4: largest batch that fits: 44"
+
+
+def test_find_remat_compiles_the_least_recomputation_first_up_to_the_first_that_fits(monkeypatch, capsys):
+    class FakeTarget:
+        name, count, devices, usable_bytes, platform, chip, peak_flops = "fake:4", 4, (), 650, "gpu", "fake", {}
+
+    memory = {"auto": 300, "none": 900, "dots": 600, "full": 300}  # bytes per device by policy
+    flops = {"auto": 130.0, "none": 100.0, "dots": 104.0, "full": 130.0}
+    monkeypatch.setattr(report, "resolve", lambda name: FakeTarget())
+    monkeypatch.setattr(report, "build", lambda config, devices, batch: config.model.backbone.remat)
+    monkeypatch.setattr(report, "compile_for", lambda target, policy: Verdict(
+        "train_step", target.name, 4, 16, 64, "bfloat16", "xla", 0.0, memory[policy] <= target.usable_bytes,
+        total_bytes=memory[policy]))
+    monkeypatch.setattr(report, "counted", lambda config, target, verdict: dataclasses.replace(
+        verdict, flops=flops[config.model.backbone.remat], model_flops=100.0))
+    recipe = _recipe("configs/single_gsv.py")
+    least = report.plan(recipe, "single_gsv", ["fake:4"], 16, False, find_remat=True)["least_remat"]["fake:4"]
+    assert least["remat"] == "dots" and least["recomputed"] == pytest.approx(4 / 104)
+    assert [v["remat"] for v in least["tried"]] == ["none", "dots"] and not least["tried"][0]["fits"]
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        "single_gsv on fake:4 at batch 16: the least recomputation that fits is remat=dots (4% of the step's FLOPs "
+        "recomputed): --config.model.backbone.remat=dots")
+    FakeTarget.usable_bytes = 200
+    least = report.plan(recipe, "single_gsv", ["fake:4"], 16, False, find_remat=True)["least_remat"]["fake:4"]
+    assert least["remat"] is None and [v["remat"] for v in least["tried"]] == ["none", "dots", "full"]
+    assert capsys.readouterr().err.splitlines()[-1].endswith("no rematerialisation policy fits (none, dots, full "
+                                                             "tried)")
+    with pytest.raises(ValueError, match="--find-remat: eval's forward pass has no backward pass"):
+        report.plan(_recipe("configs/eval.py"), "eval", ["fake:4"], None, False, find_remat=True)

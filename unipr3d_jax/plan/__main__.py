@@ -6,11 +6,12 @@ functions train.py and eval.py use, with abstract weights and inputs, compiles i
 target's chips on this machine (no accelerator needed) and prints per device the memory it needs against what the
 device has, whether it fits, the FLOPs, on TPU the compiler's estimate of the step time and the MFU it implies, and on
 every platform a roofline estimate of every instruction with the fused kernels costed (`--breakdown` splits it).
-`--find-batch` searches for the largest batch that fits by compiling; `--json` writes the verdicts. Settings are
+`--find-batch` searches for the largest batch that fits by compiling, `--find-remat` a train step's rematerialisation
+policy with the least recomputation that fits; `--json` writes the verdicts. Settings are
 overridden as on the run's command line (`--config.model.backbone.attention_implementation=splash`).
 
-Targets: TPU slices by libtpu's names (v5e:2x4, v5p:2x2x1, v6e:2x2) and GPUs by name and count (h100:8, a100-80:1,
-rtx4090:1); the compilers come with the extras plan-tpu and plan-gpu.
+Targets: TPU slices by libtpu's names (v5e:2x4, v5p:2x2x1, v6e:2x2) and GPUs by name and count (h100:8, h200:1,
+a100-80:1, rtx4090:1); the compilers come with the extras plan-tpu and plan-gpu.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "a training recipe (co
 _TARGET = flags.DEFINE_multi_string("target", None, "v5e:2x4, v5p:2x2x1, h100:8, a100-80:1, rtx4090:1 (repeatable)")
 _BATCH = flags.DEFINE_integer("batch-size", None, "global batch to compile (default: the config's)", lower_bound=1)
 _FIND = flags.DEFINE_boolean("find-batch", False, "also search for the largest batch that fits, by compiling")
+_REMAT = flags.DEFINE_boolean("find-remat", False, "for a train step: also compile it with each rematerialisation "
+                              "policy, the least recomputation first, to the first that fits")
 _JSON = flags.DEFINE_string("json", "", "write the verdicts here (JSON)")
 _BREAKDOWN = flags.DEFINE_boolean("breakdown", False, "also print the roofline estimate by category and its ten "
                                   "costliest instructions (always in the JSON)")
@@ -47,7 +50,8 @@ def main(argv) -> int:
     try:
         if _JSON.value:
             check_json_destination(_JSON.value)
-        result = plan(_CONFIG.value, config_name, _TARGET.value, _BATCH.value, _FIND.value, _BREAKDOWN.value)
+        result = plan(_CONFIG.value, config_name, _TARGET.value, _BATCH.value, _FIND.value, _BREAKDOWN.value,
+                      _REMAT.value)
     except (ValueError, RuntimeError) as error:  # a target, a setting, a program the compiler refuses
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -43,6 +43,7 @@ class Verdict:
     total_bytes: int | None = None  # arguments + outputs - donated + temporaries + code
     usable_bytes: int = 0
     flops: float | None = None  # one run of the program, all devices (`program_flops`)
+    model_flops: float | None = None  # the same without recomputation (`report.counted`)
     estimated_seconds: float | None = None  # TPU: the compiler's own estimate of one run of the program
     roofline_seconds: float | None = None  # `roofline.estimate` of one run: every instruction, every kernel costed
     breakdown: dict | None = None  # the roofline's seconds by category (roofline.CATEGORIES), adding up to it

@@ -15,7 +15,7 @@ import numpy as np
 from unipr3d_jax import eval_settings
 from unipr3d_jax.config import UniPR3DConfig, platform_compute_dtype
 from unipr3d_jax.inference import compiled_programs
-from unipr3d_jax.model import UniPR3D, init_unipr3d
+from unipr3d_jax.model import UniPR3D, inference_form, init_unipr3d
 from unipr3d_jax.sharding import abstract_on_mesh, batch_sharding, data_axis_size, make_mesh
 from unipr3d_jax.training.data import batch_shapes
 from unipr3d_jax.training.loop import abstract_state, plan_stages, stage_optimizer
@@ -59,13 +59,18 @@ def check_settings(config, devices: int, batch_size: int | None = None) -> None:
     training_settings.check_settings(config, devices)
 
 
-def with_attention(config, implementation: str):
-    """A copy of `config` whose model computes attention with `implementation`."""
+def counting_config(config, recompute: bool = True):
+    """A copy of `config` whose program XLA's cost analysis counts whole: XLA's attention (a fused kernel's custom
+    call counts nothing), the layer pairs unrolled (a loop's body counts once) and, without `recompute`, no block
+    rematerialised (a training step's model FLOPs, without the forward passes it computes twice)."""
     config = config.copy_and_resolve_references()
-    if is_training_config(config):
-        config.model.backbone.attention_implementation = implementation
-    else:
-        config.attention_implementation = implementation
+    if not is_training_config(config):
+        config.attention_implementation = "xla"
+        return config
+    config.model.backbone.attention_implementation = "xla"
+    config.model.backbone.scan_layers = False
+    if not recompute:
+        config.model.backbone.remat = "none"
     return config
 
 
@@ -111,8 +116,14 @@ def eval_program(config, devices, batch_size: int | None = None) -> Program:
     data = data_axis_size(mesh)
     batch_size = -(-(batch_size or config.batch_size) // data) * data  # the Describer's rounding
     model_config = eval_model_config(config, devices[0].platform)
-    model = UniPR3D(model_config)
-    variables = abstract_on_mesh(mesh, jax.eval_shape(lambda: init_unipr3d(model_config, jax.random.PRNGKey(0))[1]))
+    describing = {}  # the Describer's model and variables, as it runs them (`model.inference_form`)
+
+    def described_variables():
+        describing["model"], variables = inference_form(*init_unipr3d(model_config, jax.random.PRNGKey(0)))
+        return variables
+
+    variables = abstract_on_mesh(mesh, jax.eval_shape(described_variables))
+    model = describing["model"]
     height, width = config.image_size
     images = jax.ShapeDtypeStruct((batch_size, config.sequence_length, height, width, 3), np.float32,
                                   sharding=batch_sharding(mesh))

@@ -16,18 +16,21 @@ import jax
 
 from unipr3d_jax.attention import FUSED_KERNEL_PLATFORM
 from unipr3d_jax.plan.compiled import MAX_BATCH, Verdict, compile_for, find_batch, program_flops
-from unipr3d_jax.plan.programs import build, check_settings, with_attention
+from unipr3d_jax.plan.programs import build, check_settings, counting_config, is_training_config
 from unipr3d_jax.plan.targets import Target, resolve
 
 GIB = 2 ** 30
 
 
 def plan(config, config_name: str, target_names, batch_size: int | None, search: bool,
-         show_breakdown: bool = False) -> dict:
-    """Compiles the config's program for every target (and searches the largest batch with `search`), printing
-    each verdict as it comes (with the roofline's breakdown when `show_breakdown`); the whole result for
-    `write_json`."""
-    rows, largest = [], {}
+         show_breakdown: bool = False, find_remat: bool = False) -> dict:
+    """Compiles the config's program for every target (and searches the largest batch with `search`, and a train
+    step's least rematerialisation that fits with `find_remat`), printing each verdict as it comes (with the
+    roofline's breakdown when `show_breakdown`); the whole result for `write_json`."""
+    rows, largest, least = [], {}, {}
+    if find_remat and not is_training_config(config):
+        raise ValueError("--find-remat: eval's forward pass has no backward pass to rematerialise; give a training "
+                         "recipe")
     targets = [resolve(name) for name in target_names]  # every name and setting checked before minutes of compiling
     for target in targets:
         try:
@@ -37,18 +40,14 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
     print(header(), flush=True)
     for target in targets:
         _say(f"compiling {config_name} for {target.name} ({target.count} x {target.chip}) ...")
-        verdict = compile_for(target, build(config, target.devices, batch_size))
-        if uses_fused_kernel(verdict) or (verdict.attention == "default" and verdict.message):
-            # the kernels' custom calls count no FLOPs (and unset attention that ran out of the TPU's memory may
-            # have held one)
-            same_with_xla = build(with_attention(config, "xla"), target.devices, verdict.batch_size)
-            verdict = dataclasses.replace(verdict, flops=program_flops(same_with_xla.function.lower(
-                *same_with_xla.args)))
+        verdict = counted(config, target, compile_for(target, build(config, target.devices, batch_size)))
         rows.append(dict(dataclasses.asdict(verdict), config=config_name, mfu=mfu(verdict, target),
                          roofline_mfu=roofline_mfu(verdict, target)))
         print(table_row(config_name, verdict, target), flush=True)
         if show_breakdown:
             print(breakdown_lines(verdict), flush=True)
+        if find_remat:
+            least[target.name] = least_remat(config, config_name, target, verdict.batch_size)
         if search:
             found, tried = find_batch(config, target, verdict.batch_size, known=(verdict,),
                                       on_verdict=lambda v, t=target: print(table_row(config_name, v, t), flush=True))
@@ -57,8 +56,54 @@ def plan(config, config_name: str, target_names, batch_size: int | None, search:
                                     "tried": [dataclasses.asdict(v) for v in tried]}
             _say(f"{config_name} on {target.name}: largest batch that fits: {found if found else 'none'}"
                  + (f", the search's ceiling ({MAX_BATCH}): larger batches were not tried" if ceiling else ""))
-    return {"config": config_name, "verdicts": rows, "largest_batch": largest, "machine": machine(),
-            "date": datetime.date.today().isoformat()}
+    return {"config": config_name, "verdicts": rows, "largest_batch": largest, "least_remat": least,
+            "machine": machine(), "date": datetime.date.today().isoformat()}
+
+
+# Rematerialisation policies (config.model.backbone.remat), from the least recomputation to the most
+REMAT_BY_RECOMPUTATION = ("none", "dots", "full")
+
+
+def least_remat(config, config_name: str, target: Target, batch_size: int) -> dict:
+    """The train step's policy with the least recomputation that fits `target` at `batch_size`, by compiling each in
+    turn until one fits, printing each verdict: {"remat" (None if none fits), "recomputed" (its share of the
+    step's FLOPs), "tried" (the verdicts, with their policy)}."""
+    tried = []
+    for policy in REMAT_BY_RECOMPUTATION:
+        trial = config.copy_and_resolve_references()
+        trial.model.backbone.remat = policy
+        verdict = counted(trial, target, compile_for(target, build(trial, target.devices, batch_size)))
+        tried.append(dict(dataclasses.asdict(verdict), remat=policy))
+        print(table_row(f"{config_name} remat={policy}", verdict, target), flush=True)
+        if verdict.fits:
+            recomputed = 1 - verdict.model_flops / verdict.flops if verdict.flops and verdict.model_flops else None
+            _say(f"{config_name} on {target.name} at batch {batch_size}: the least recomputation that fits is "
+                 f"remat={policy}" + ("" if recomputed is None else f" ({recomputed:.0%} of the step's FLOPs "
+                                                                    "recomputed)")
+                 + f": --config.model.backbone.remat={policy}")
+            return {"remat": policy, "recomputed": recomputed, "tried": tried}
+    _say(f"{config_name} on {target.name} at batch {batch_size}: no rematerialisation policy fits "
+         f"({', '.join(REMAT_BY_RECOMPUTATION)} tried)")
+    return {"remat": None, "recomputed": None, "tried": tried}
+
+
+def counted(config, target: Target, verdict: Verdict) -> Verdict:
+    """The verdict with its program's FLOPs counted whole (`programs.counting_config`), as run and without
+    recomputation (`model_flops`, what MFU counts as useful work)."""
+    training = is_training_config(config)
+    whole = not (uses_fused_kernel(verdict) or (verdict.attention == "default" and verdict.message)  # (1)
+                 or training and config.model.backbone.scan_layers)
+    # (1) unset attention that ran out of the TPU's memory may have held a kernel
+    flops = verdict.flops if whole else _lowered_flops(counting_config(config), target, verdict.batch_size)
+    model_flops = flops
+    if training and config.model.backbone.remat != "none":
+        model_flops = _lowered_flops(counting_config(config, recompute=False), target, verdict.batch_size)
+    return dataclasses.replace(verdict, flops=flops, model_flops=model_flops)
+
+
+def _lowered_flops(config, target: Target, batch_size: int) -> float | None:
+    program = build(config, target.devices, batch_size)
+    return program_flops(program.function.lower(*program.args))
 
 
 def at_ceiling(found: int | None, tried: list[Verdict]) -> bool:
@@ -67,23 +112,24 @@ def at_ceiling(found: int | None, tried: list[Verdict]) -> bool:
 
 
 def mfu(verdict: Verdict, target: Target) -> float | None:
-    """The program's FLOPs per device over the compiler's own estimate of its time, as a fraction of the chip's
+    """The model's FLOPs per device over the compiler's own estimate of its time, as a fraction of the chip's
     peak: an upper bound on its model FLOPs utilisation. TPU only (GPU compiles give no estimate), and not with a
     fused kernel, whose time the estimate does not know."""
     peak = target.peak_flops.get("bfloat16")  # TPU matmuls run on the bfloat16 MXUs at the default precision
-    if (target.platform != "tpu" or uses_fused_kernel(verdict) or not verdict.flops
+    if (target.platform != "tpu" or uses_fused_kernel(verdict) or not verdict.model_flops
             or not verdict.estimated_seconds or not peak):
         return None
-    return verdict.flops / verdict.devices / verdict.estimated_seconds / peak
+    return verdict.model_flops / verdict.devices / verdict.estimated_seconds / peak
 
 
 def roofline_mfu(verdict: Verdict, target: Target) -> float | None:
-    """The program's FLOPs per device over the roofline estimate, as a fraction of the chip's peak for its compute
-    dtype: an upper bound on its MFU, on every platform and with the fused kernels costed."""
+    """The model's FLOPs per device (recomputation not counted) over the roofline estimate, as a fraction of the
+    chip's peak for its compute dtype: an upper bound on its MFU, on every platform and with the fused kernels
+    costed."""
     dtype = "float32" if verdict.compute_dtype == "float32" and "float32" in target.peak_flops else "bfloat16"
-    if not verdict.flops or not verdict.roofline_seconds:
+    if not verdict.model_flops or not verdict.roofline_seconds:
         return None
-    return verdict.flops / verdict.devices / verdict.roofline_seconds / target.peak_flops[dtype]
+    return verdict.model_flops / verdict.devices / verdict.roofline_seconds / target.peak_flops[dtype]
 
 
 def breakdown_lines(verdict: Verdict) -> str:
@@ -110,7 +156,7 @@ def uses_fused_kernel(verdict: Verdict) -> bool:
 
 
 COLUMNS = ("program", "target", "batch", "dtype", "attention", "args GiB", "temp GiB", "total GiB", "usable GiB",
-           "fits", "TFLOP/step", "est. s", "MFU bound", "roofline s", "roofline MFU", "compile s")
+           "fits", "TFLOP/step", "model TFLOP", "est. s", "MFU bound", "roofline s", "roofline MFU", "compile s")
 
 
 def header() -> str:
@@ -127,6 +173,7 @@ def table_row(config_name: str, v: Verdict, target: Target) -> str:
              gib(v.argument_bytes), gib(v.temp_bytes), gib(v.total_bytes), gib(v.usable_bytes),
              "yes" if v.fits else ("no (compiler)" if v.message else "no"),
              "-" if v.flops is None else f"{v.flops / 1e12:.2f}",
+             "-" if v.model_flops is None else f"{v.model_flops / 1e12:.2f}",
              "-" if v.estimated_seconds is None else f"{v.estimated_seconds:.3f}",
              "-" if bound is None else f"{bound:.0%}",
              "-" if v.roofline_seconds is None else f"{v.roofline_seconds:.3f}",
