@@ -74,11 +74,27 @@ def cost_and_memory(compiled, seconds: float, dtype: str) -> dict:
     xla_bytes = None if memory is None else (memory.argument_size_in_bytes + memory.output_size_in_bytes
                                              + memory.temp_size_in_bytes)
     stats = jax.devices()[0].memory_stats() or {}
+    roofline_s = roofline_seconds(compiled)
     return {"tflop": flops / 1e12 if flops else None,
             "tflop_per_s": flops / seconds / 1e12 if flops else None,
             "mfu": flops / seconds / (peak * 1e12) if flops and peak else None,
+            "roofline_ms": roofline_s * 1e3 if roofline_s else None,
+            "measured_over_roofline": seconds / roofline_s if roofline_s else None,
             "xla_memory_gib": xla_bytes / 2**30 if xla_bytes is not None else None,
             "device_peak_gib": stats["peak_bytes_in_use"] / 2**30 if "peak_bytes_in_use" in stats else None}
+
+
+def roofline_seconds(compiled) -> float | None:
+    """The planner's roofline estimate of one run of `compiled` (`unipr3d_jax.plan.roofline`) at the rates
+    targets.json gives this device's kind, or None for a kind it does not list: beside a measured time, the first
+    run on a device calibrates the planner's estimates."""
+    import jax
+
+    from unipr3d_jax.plan import roofline
+    from unipr3d_jax.plan.targets import rates_of_device
+
+    rates = rates_of_device(jax.devices()[0].device_kind)
+    return None if rates is None else sum(c.seconds for c in roofline.estimate(compiled.as_text(), rates[1]))
 
 
 def report(name: str, rows: list[dict], columns: list[str]) -> Path:

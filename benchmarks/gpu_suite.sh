@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every accelerator benchmark in one go, cut off at 9 minutes in all (the limits below; not yet run on a GPU): VGGT-1B backbone and the full UniPR-3D
 # descriptor at 392x518, single frame and 5-frame sequences, float32 and bfloat16, XLA and cuDNN attention; the
-# seq5 train step in bfloat16; exact search; the inference engine on every device, with the frame cache. Writes benchmarks/results/*.json (or $BENCHMARK_RESULTS/), and copies
+# seq5 train step in bfloat16; exact search; the inference engine on every device, with the frame cache; each
+# program's measured time beside the planner's roofline estimate of it. Writes benchmarks/results/*.json (or $BENCHMARK_RESULTS/), and copies
 # them to $OUT when set.
 #
 #   bash benchmarks/gpu_suite.sh            # with the project installed in the current Python
@@ -50,6 +51,9 @@ else
   run 120 benchmarks/search.py --database-rows 10000 --dtype float16
   run 120 benchmarks/inference.py --preset tiny --image-size 56x70 --images 16 --frames 10
 fi
+
+# Each program's measured time beside the planner's roofline estimate of it (on a device targets.json lists)
+run 60 benchmarks/roofline_calibration.py
 
 if [ -n "${OUT:-}" ]; then
   mkdir -p "$OUT/results" && cp "${BENCHMARK_RESULTS:-benchmarks/results}"/*.json "$OUT/results/"

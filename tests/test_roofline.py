@@ -11,7 +11,7 @@ import pytest
 from jax.sharding import SingleDeviceSharding
 
 from unipr3d_jax.plan import roofline
-from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, compiler_installed, resolve
+from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, compiler_installed, rates_of_device, resolve
 
 needs_tpu = pytest.mark.skipif(not compiler_installed("tpu"),
                                reason=f"XLA's TPU compiler is not installed: pip install 'unipr3d-jax[{TPU_EXTRA}]'")
@@ -121,3 +121,14 @@ def test_a_splash_call_costs_its_padded_tokens_and_a_head_dim_of_the_mxus_width(
                if c.category == roofline.ATTENTION}
     one_matmul = 2 * 2 * 4 * 1152 * 1152 * 128
     assert kernels == {"splash_mha_fwd": 2 * one_matmul, "splash_mha_dq": 3 * one_matmul}
+
+
+def test_a_real_device_finds_its_targets_rates_by_the_kind_it_reports():
+    """What the GPU suite prices its measured programs with: the entry whose device_kinds hold the device's kind
+    (an H200 by its own memory bandwidth, not an H100's), nothing for a kind no entry lists."""
+    name, rates = rates_of_device("NVIDIA H200")
+    assert name == "h200" and rates.platform == "gpu" and rates.memory_bandwidth == 4.8e12
+    assert rates.matmul_peak("bf16") == 9.89e14
+    name, rates = rates_of_device("TPU v5 lite")
+    assert (name, rates.platform, rates.memory_bandwidth, rates.matmul_peak("bf16")) == ("v5e", "tpu", 8.19e11, 1.97e14)
+    assert rates_of_device("cpu") is None and rates_of_device("NVIDIA H100 PCIe") is None

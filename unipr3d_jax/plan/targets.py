@@ -12,6 +12,8 @@ import importlib.util
 import json
 import os
 
+from unipr3d_jax.plan.roofline import Chip
+
 TPU_EXTRA, GPU_EXTRA = "plan-tpu", "plan-gpu"
 # The share of a GPU's memory JAX takes for its arrays unless XLA_PYTHON_CLIENT_MEM_FRACTION says otherwise.
 GPU_MEMORY_FRACTION = 0.75
@@ -48,6 +50,17 @@ class Target:
 
 def facts() -> dict:
     return json.loads(importlib.resources.files("unipr3d_jax.plan").joinpath("targets.json").read_text())
+
+
+def rates_of_device(device_kind: str):
+    """(the targets.json name, its `roofline.Chip`) of a real device by the kind it reports
+    (`jax.Device.device_kind`), or None for a kind no entry lists (CPUs among them)."""
+    for platform, entries in (("tpu", facts()["tpu"]), ("gpu", facts()["gpu"])):
+        for name, entry in entries.items():
+            if device_kind in entry["device_kinds"]:
+                bandwidth = entry["memory_bandwidth"] if platform == "tpu" else entry["device"]["memory_bandwidth"]
+                return name, Chip(entry["peak_flops"], bandwidth, entry["interconnect_bandwidth"], platform)
+    return None
 
 
 def target_names() -> list[str]:
