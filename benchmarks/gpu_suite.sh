@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every accelerator benchmark in one go, cut off at 9 minutes in all (the limits below; not yet run on a GPU): VGGT-1B backbone and the full UniPR-3D
+# Every accelerator benchmark in one go, cut off at 9 min 20 s in all (the limits below; not yet run on a GPU): VGGT-1B backbone and the full UniPR-3D
 # descriptor at 392x518, single frame and 5-frame sequences, float32 and bfloat16, XLA and cuDNN attention; the
 # seq5 train step in bfloat16; exact search; the inference engine on every device, with the frame cache; each
 # program's measured time beside the planner's roofline estimate of it. Writes benchmarks/results/*.json (or $BENCHMARK_RESULTS/), and copies
@@ -49,11 +49,11 @@ else
   run 180 benchmarks/train_step.py "${tiny[@]}" --frames 3 --queries 1 --negatives 2 --dtypes bfloat16 \
     --remat full --small-heads --repeats 2
   run 120 benchmarks/search.py --database-rows 10000 --dtype float16
-  run 120 benchmarks/inference.py --preset tiny --image-size 56x70 --images 16 --frames 10
+  run 120 benchmarks/inference.py --preset tiny --image-size 112x140 --images 16 --frames 10  # 80 patches a frame: more than the 64 clusters
 fi
 
 # Each program's measured time beside the planner's roofline estimate of it (on a device targets.json lists)
-run 60 benchmarks/roofline_calibration.py
+run 20 benchmarks/roofline_calibration.py
 
 if [ -n "${OUT:-}" ]; then
   mkdir -p "$OUT/results" && cp "${BENCHMARK_RESULTS:-benchmarks/results}"/*.json "$OUT/results/"
