@@ -132,3 +132,18 @@ def test_a_real_device_finds_its_targets_rates_by_the_kind_it_reports():
     name, rates = rates_of_device("TPU v5 lite")
     assert (name, rates.platform, rates.memory_bandwidth, rates.matmul_peak("bf16")) == ("v5e", "tpu", 8.19e11, 1.97e14)
     assert rates_of_device("cpu") is None and rates_of_device("NVIDIA H100 PCIe") is None
+
+
+@needs_gpu
+def test_an_all_reduce_costs_a_rings_traffic_over_the_devices_it_spans():
+    """A sum over a batch split across 4 H100s: one all-reduce of the (features,) partial sums, 2 (n - 1) / n of its
+    bytes over NVLink, n read from the mesh axes its replica groups name."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    target = resolve("h100:4")
+    mesh = jax.sharding.Mesh(target.devices, ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+    rows = jax.ShapeDtypeStruct((4096, 8192), jnp.float32, sharding=NamedSharding(mesh, PartitionSpec("data")))
+    compiled = jax.jit(lambda x: x.sum(axis=0), out_shardings=NamedSharding(mesh, PartitionSpec())).lower(
+        rows).compile(dict(target.compiler_options))
+    reduce, = [c for c in _costs(target, compiled) if c.category == roofline.COLLECTIVE]
+    assert reduce.seconds == pytest.approx(2 * 3 / 4 * 8192 * 4 / target.interconnect_bandwidth)

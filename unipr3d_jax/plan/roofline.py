@@ -334,8 +334,13 @@ class _Estimator:
 
 
 def _group_size(instruction: _Instruction) -> int:
-    """Devices in each of the collective's replica groups ({{0,1},{2,3}} or the iota form [2,2]<=[4])."""
+    """Devices in each of the collective's replica groups: listed ({{0,1},{2,3}}), in the iota form ([2,2]<=[4]),
+    or as the mesh axes they span (mesh['axis_0'=2,'axis_1'=4] {'axis_0'}: the product of those axes' sizes)."""
     text = instruction.attributes
+    mesh = re.search(r"replica_groups=mesh\[([^\]]*)\]\s*\{([^}]*)\}", text)
+    if mesh:
+        sizes = {name: int(size) for name, size in re.findall(r"'([^']+)'=(\d+)", mesh.group(1))}
+        return math.prod(sizes[name] for name in re.findall(r"'([^']+)'", mesh.group(2)))
     iota = re.search(r"replica_groups=\[([\d,]+)\]<=", text)
     if iota:
         return int(iota.group(1).split(",")[-1])
