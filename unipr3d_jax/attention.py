@@ -282,12 +282,11 @@ def rope_2d(x, positions, frequency: float = 100.0):
 def _rope_1d(x, positions, frequency):
     dim = x.shape[-1]
     inv_freq = 1.0 / (frequency ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
-    angles = positions.astype(jnp.float32)[..., None] * inv_freq
-    angles = jnp.concatenate([angles, angles], axis=-1).astype(x.dtype)
+    angles = (positions.astype(jnp.float32)[..., None] * inv_freq).astype(x.dtype)
     cos, sin = jnp.cos(angles)[..., None, :], jnp.sin(angles)[..., None, :]  # broadcast over heads
     first, second = x[..., : dim // 2], x[..., dim // 2:]
-    rotated = jnp.concatenate([-second, first], axis=-1)
-    return x * cos + rotated * sin
+    # x * cos + rotate_half(x) * sin, each half on its own: no rotated copy of x to write and read
+    return jnp.concatenate([first * cos - second * sin, second * cos + first * sin], axis=-1)
 
 
 def patch_positions(grid_h: int, grid_w: int, num_special: int):
