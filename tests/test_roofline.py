@@ -92,6 +92,18 @@ def test_a_loop_counts_each_run_and_reads_its_slice_of_the_stacked_weights():
 
 
 @needs_tpu
+def test_a_tpu_loop_without_a_known_trip_count_runs_as_its_condition_says():
+    """libtpu drops the loop's known_trip_count: the count is read from its `counter < 24` condition."""
+    def stacked(x, w):
+        return jax.lax.scan(lambda carry, layer: (jnp.tanh(carry @ layer), None), x, w)[0]
+
+    target, compiled = _compiled("v5e:1x1", stacked, ((512, 512), jnp.bfloat16), ((24, 512, 512), jnp.bfloat16))
+    assert '"known_trip_count"' not in compiled.as_text()  # (the test's name is in the metadata)
+    costs = _costs(target, compiled)
+    assert sum(c.flops * c.runs for c in costs if c.category == roofline.MATMUL) == 24 * 2 * 512 ** 3
+
+
+@needs_tpu
 @pytest.mark.parametrize("function, shapes", [
     (lambda a, b, c: jnp.tanh(a @ b) * 2 + c, [((2048, 2048), jnp.bfloat16)] * 3),
     (lambda a, c: jnp.exp(a) * c + 1, [((1 << 24,), jnp.float32)] * 2),

@@ -185,16 +185,38 @@ class _Estimator:
     def run(self, computation: str, runs: int) -> None:
         instructions = self.computations[computation]
         shapes = {i.name: i.shape for i in instructions}
+        by_name = {i.name: i for i in instructions}
         for instruction in instructions:
-            self._one(instruction, shapes, runs)
+            if instruction.opcode == "while":
+                self.run(_attribute(instruction, "body").lstrip("%"), runs * self._trips(instruction, by_name))
+            else:
+                self._one(instruction, shapes, runs)
+
+    def _trips(self, loop: _Instruction, caller: dict) -> int:
+        """How often a while loop runs its body: the compiler's known_trip_count (GPU), else the bound of its
+        condition's `counter < constant` and the counter's constant start in the loop's initial tuple (TPU drops
+        the count; a scan's counter steps by one)."""
+        known = _backend_config(loop).get("known_trip_count")
+        if known:
+            return int(known["n"])
+        condition = self.computations[_attribute(loop, "condition").lstrip("%")]
+        named = {i.name: i for i in condition}
+        root = next(i for i in condition if i.root)
+        if root.opcode == "compare" and "direction=LT" in root.attributes and len(root.operands) == 2:
+            counter, bound = (named.get(o) for o in root.operands)
+            if counter is not None and bound is not None and bound.opcode == "constant" \
+                    and counter.opcode == "get-tuple-element":
+                index = int(_attribute(counter, "index"))
+                start = caller.get(loop.operands[0]) if loop.operands else None
+                first = caller.get(start.operands[index]) if start is not None and start.opcode == "tuple" else None
+                begin = int(first.arguments) if first is not None and first.opcode == "constant" else 0
+                return int(bound.arguments) - begin
+        raise ValueError(f"while loop %{loop.name}: no known trip count and no `counter < constant` condition; the "
+                         "roofline cannot tell how often it runs")
 
     def _one(self, instruction: _Instruction, shapes: dict, runs: int) -> None:
         opcode = instruction.opcode
         if opcode in _FREE or opcode.endswith("-done"):
-            return
-        if opcode == "while":
-            trips = int(_backend_config(instruction).get("known_trip_count", {}).get("n", 1))
-            self.run(_attribute(instruction, "body").lstrip("%"), runs * trips)
             return
         if opcode in ("call", "async-start"):
             called = _attribute(instruction, "to_apply") or _attribute(instruction, "calls")
