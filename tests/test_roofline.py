@@ -91,6 +91,16 @@ def test_a_loop_counts_each_run_and_reads_its_slice_of_the_stacked_weights():
     assert roofline.costliest(costs, 1)[0].seconds == max(c.seconds for c in costs)
 
 
+def test_a_tpu_layouts_tiles_pad_the_two_most_minor_dimensions():
+    """What splash's inputs occupy: (batch, heads, tokens, 64) in 8 x 128 tiles moves 1,048 rows of 128 lanes per
+    head (with the tokens minor, 1,152 lanes of 64 rows); without a tiled layout (GPU) the array's own size."""
+    head_major = "bf16[10,16,1041,64]{3,2,1,0:T(8,128)(2,1)}"
+    assert roofline.shape_bytes(head_major) == 10 * 16 * 1048 * 128 * BF16
+    assert roofline.shape_bytes("bf16[10,16,1041,64]{2,3,1,0:T(8,128)(2,1)}") == 10 * 16 * 1152 * 64 * BF16  # tokens minor
+    assert roofline.shape_bytes("(f32[5205,32]{0,1:T(8,128)}, s32[]{:T(128)})") == 5248 * 32 * 4 + 4
+    assert roofline.shape_bytes("bf16[10,16,1041,64]{3,2,1,0}") == 10 * 16 * 1041 * 64 * BF16
+
+
 @needs_tpu
 def test_a_tpu_loop_without_a_known_trip_count_runs_as_its_condition_says():
     """libtpu drops the loop's known_trip_count: the count is read from its `counter < 24` condition."""

@@ -24,6 +24,7 @@ MXU_WIDTH = 128  # TPU: the matmul units' lanes; a smaller head_dim leaves the r
 _BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
           "s64": 8, "u64": 8, "f64": 8, "c64": 8, "c128": 16, "s4": 0.5, "u4": 0.5, "token": 0}
 _ARRAY = re.compile(r"\b([a-z]\w*)\[([\d,]*)\]")
+_LAID_OUT = re.compile(r"\b([a-z]\w*)\[([\d,]*)\](?:\{([\d,]*)(?::T\((\d+),(\d+)\))?[^}]*\})?")
 _FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id", "replica-id",
          "opt-barrier", "iota", "add-dependency", "domain"}
 _COLLECTIVES = {"all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute",
@@ -82,7 +83,18 @@ def _arrays(shape: str) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def shape_bytes(shape: str) -> float:
-    return sum(_BYTES.get(dtype, 4) * math.prod(dims) for dtype, dims in _arrays(shape))
+    """The bytes an array of this shape occupies, and moves: on TPU, where a layout tiles its two most minor
+    dimensions ({1,0:T(8,128)}), each rounded up to its tile (a head_dim of 64 fills half of every 128 lanes)."""
+    total = 0.0
+    for dtype, dims, minor_to_major, rows, lanes in _LAID_OUT.findall(shape):
+        sizes = [int(d) for d in dims.split(",") if d]
+        order = [int(d) for d in minor_to_major.split(",") if d]
+        if lanes and order:
+            sizes[order[0]] = -(-sizes[order[0]] // int(lanes)) * int(lanes)
+            if len(order) > 1:
+                sizes[order[1]] = -(-sizes[order[1]] // int(rows)) * int(rows)
+        total += _BYTES.get(dtype, 4) * math.prod(sizes)
+    return total
 
 
 def _closing(text: str, start: int) -> int:
