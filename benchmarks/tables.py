@@ -77,6 +77,26 @@ def _plan_cells(r: dict) -> list[str]:
             seconds(r["compile_s"])]
 
 
+def _roofline_rows(records: list[dict]) -> list[list]:
+    """Today's defaults (nothing overridden but the scanned layout or the rematerialisation) with every kernel
+    costed: the estimate, the MFU of the model's FLOPs and the breakdown's shares."""
+    rows = []
+    for r in records:
+        if " default" not in r["case"] or r.get("model_tflop_per_step") is None:  # kernel unset, nothing forced
+            continue
+        total, model = r["tflop_per_step"], r["model_tflop_per_step"]
+        shares = [("< 1 %" if 0 < part < r["roofline_s"] / 200 else percent(part / r["roofline_s"]))
+                  for part in r["breakdown_s"].values()]
+        libtpu = ms(1000 * r["estimated_s"]) if (r["estimated_s"] or 0) > 0 else "-"
+        remat = {None: "-", "default": "auto (full)"}.get(r["remat"], r["remat"])
+        rows.append([_plan_program(r) + (" (scanned)" if r["case"].endswith(" scan") else ""), r["target"],
+                     str(r["batch"]), remat, f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else
+                     _over_the_chip(r["compiler_message"]), "yes" if r["fits"] else "**no**", f"{total:,.1f}",
+                     f"{model:,.1f}", percent(1 - model / total), ms(1000 * r["roofline_s"]),
+                     f"**{percent(r['roofline_mfu'])}**", *shares, libtpu])
+    return rows
+
+
 # name -> (result files, headers, rows from the records); files are read in order and their records concatenated.
 TABLES = {
     "attention-vs-torch": (["attention_vs_torch"], [
@@ -174,6 +194,10 @@ TABLES = {
         "program", "target", "batch", "compute", "attention", "remat", "memory per device", "usable", "fits",
         "largest batch", "TFLOP per step", "TPU estimate", "MFU bound", "roofline", "roofline MFU", "compile"],
         each(lambda r: [_plan_program(r), r["target"], *_plan_cells(r)])),
+    "plan-roofline": (["plan"], [
+        "program", "target", "batch", "remat", "memory per device", "fits", "TFLOP as run", "model TFLOP", "recomputed",
+        "roofline", "MFU of the model's FLOPs", "matmuls", "attention kernels", "memory-bound fusions", "collectives",
+        "the rest", "libtpu estimate"], _roofline_rows),
     "provenance": (["provenance"], ["what is proved", "size", "time", "per million images"],
                    each(lambda r: [r["what"], r["size"], seconds(r["seconds"]),
                                    seconds(r["per_million_images_s"]) if r.get("per_million_images_s") else "-"])),
