@@ -85,15 +85,18 @@ def _roofline_rows(records: list[dict]) -> list[list]:
         if " default" not in r["case"] or r.get("model_tflop_per_step") is None:  # kernel unset, nothing forced
             continue
         total, model = r["tflop_per_step"], r["model_tflop_per_step"]
-        shares = [("< 1 %" if 0 < part < r["roofline_s"] / 200 else percent(part / r["roofline_s"]))
-                  for part in r["breakdown_s"].values()]
+        if r["roofline_s"] is None:  # over the TPU's memory: the compiler gave no program to estimate
+            estimate = ["-"] * 8
+        else:
+            shares = [("< 1 %" if 0 < part < r["roofline_s"] / 200 else percent(part / r["roofline_s"]))
+                      for part in r["breakdown_s"].values()]
+            estimate = [ms(1000 * r["roofline_s"]), f"**{percent(r['roofline_mfu'])}**", *shares]
         libtpu = ms(1000 * r["estimated_s"]) if (r["estimated_s"] or 0) > 0 else "-"
         remat = {None: "-", "default": "auto (full)"}.get(r["remat"], r["remat"])
         rows.append([_plan_program(r) + (" (scanned)" if r["case"].endswith(" scan") else ""), r["target"],
                      str(r["batch"]), remat, f"{r['total_gib']:,.1f} GiB" if r["total_gib"] is not None else
                      _over_the_chip(r["compiler_message"]), "yes" if r["fits"] else "**no**", f"{total:,.1f}",
-                     f"{model:,.1f}", percent(1 - model / total), ms(1000 * r["roofline_s"]),
-                     f"**{percent(r['roofline_mfu'])}**", *shares, libtpu])
+                     f"{model:,.1f}", percent(1 - model / total), *estimate, libtpu])
     return rows
 
 
