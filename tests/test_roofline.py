@@ -101,6 +101,28 @@ def test_a_tpu_layouts_tiles_pad_the_two_most_minor_dimensions():
     assert roofline.shape_bytes("bf16[10,16,1041,64]{3,2,1,0}") == 10 * 16 * 1041 * 64 * BF16
 
 
+def test_an_asynchronous_copy_into_vmem_moves_its_bytes_once_and_what_it_brought_is_read_on_chip():
+    """libtpu's prefetches: a copy-start's output tuple holds its source again and a slice-start's its whole
+    operand; each moves the destination's bytes through HBM once, and the VMEM (S(1)) arrays cost no HBM traffic."""
+    weights, vmem = "f32[2048,1024]{1,0:T(8,128)}", "{1,0:T(8,128)S(1)}"
+    module = f"""HloModule prefetch
+
+ENTRY %main (p: f32[2048,1024]) -> (f32[2048,1024], f32[256,1024]) {{
+  %p = {weights} parameter(0)
+  %copy-start = (f32[2048,1024]{vmem}, {weights}, u32[]{{:S(2)}}) copy-start(%p)
+  %copy-done = f32[2048,1024]{vmem} copy-done(%copy-start)
+  %slice-start = (({weights}), f32[256,1024]{vmem}, s32[]{{:S(2)}}) slice-start(%p), slice={{[0:256], [0:1024]}}
+  %slice-done = f32[256,1024]{vmem} slice-done(%slice-start)
+  %negate = f32[256,1024]{vmem} negate(%slice-done)
+  ROOT %t = (f32[2048,1024]{vmem}, f32[256,1024]{vmem}) tuple(%copy-done, %negate)
+}}
+"""
+    v5e = roofline.Chip({"bfloat16": 1.97e14}, 8.19e11, 2e11, "tpu")
+    costs = {c.name: c.bytes for c in roofline.estimate(module, v5e)}
+    assert costs == {"copy-start": 2048 * 1024 * 4, "slice-start": 256 * 1024 * 4, "negate": 0}
+    assert roofline.shape_bytes(f"f32[256,1024]{vmem}") == 0
+
+
 @needs_tpu
 def test_a_tpu_loop_without_a_known_trip_count_runs_as_its_condition_says():
     """libtpu drops the loop's known_trip_count: the count is read from its `counter < 24` condition."""

@@ -24,7 +24,7 @@ MXU_WIDTH = 128  # TPU: the matmul units' lanes; a smaller head_dim leaves the r
 _BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
           "s64": 8, "u64": 8, "f64": 8, "c64": 8, "c128": 16, "s4": 0.5, "u4": 0.5, "token": 0}
 _ARRAY = re.compile(r"\b([a-z]\w*)\[([\d,]*)\]")
-_LAID_OUT = re.compile(r"\b([a-z]\w*)\[([\d,]*)\](?:\{([\d,]*)(?::T\((\d+),(\d+)\))?[^}]*\})?")
+_LAID_OUT = re.compile(r"\b([a-z]\w*)\[([\d,]*)\](?:\{([\d,]*)(?::T\((\d+),(\d+)\))?[^}S]*(?:S\((\d+)\))?[^}]*\})?")
 _FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id", "replica-id",
          "opt-barrier", "iota", "add-dependency", "domain"}
 _COLLECTIVES = {"all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute",
@@ -83,18 +83,25 @@ def _arrays(shape: str) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def shape_bytes(shape: str) -> float:
-    """The bytes an array of this shape occupies, and moves: on TPU, where a layout tiles its two most minor
-    dimensions ({1,0:T(8,128)}), each rounded up to its tile (a head_dim of 64 fills half of every 128 lanes)."""
-    total = 0.0
-    for dtype, dims, minor_to_major, rows, lanes in _LAID_OUT.findall(shape):
+    """The bytes the arrays of this shape move to and from the device's memory: on TPU, where a layout tiles its
+    two most minor dimensions ({1,0:T(8,128)}), each rounded up to its tile (a head_dim of 64 fills half of every
+    128 lanes), and nothing for an array in an on-chip memory space (S(1), VMEM), which another instruction's
+    asynchronous copy brought there."""
+    return sum(size for _, size, on_chip in _laid_out(shape) if not on_chip)
+
+
+def _laid_out(shape: str) -> list[tuple[str, float, bool]]:
+    """(dtype, bytes in its tiled layout, whether it is in an on-chip memory space) of each array in `shape`."""
+    arrays = []
+    for dtype, dims, minor_to_major, rows, lanes, space in _LAID_OUT.findall(shape):
         sizes = [int(d) for d in dims.split(",") if d]
         order = [int(d) for d in minor_to_major.split(",") if d]
         if lanes and order:
             sizes[order[0]] = -(-sizes[order[0]] // int(lanes)) * int(lanes)
             if len(order) > 1:
                 sizes[order[1]] = -(-sizes[order[1]] // int(rows)) * int(rows)
-        total += _BYTES.get(dtype, 4) * math.prod(sizes)
-    return total
+        arrays.append((dtype, _BYTES.get(dtype, 4) * math.prod(sizes), bool(space) and int(space) > 0))
+    return arrays
 
 
 def _closing(text: str, start: int) -> int:
@@ -252,6 +259,11 @@ class _Estimator:
         dynamic-slice reads its slice, as a loop over stacked layers does) and what it updates in place (a
         dynamic-update-slice writes its update)."""
         opcode = instruction.opcode
+        if opcode == "copy-start":  # (destination, source, context): the source's bytes in, the destination's out
+            return shape_bytes(instruction.shape)
+        if opcode == "slice-start":  # ((source), slice, context): the slice read, and written where it goes
+            _, (_, size, on_chip), *_ = _laid_out(instruction.shape)
+            return size + (0.0 if on_chip else size)
         if opcode == "dynamic-slice":
             return 2 * shape_bytes(instruction.shape)
         if opcode == "dynamic-update-slice":
@@ -296,10 +308,10 @@ class _Estimator:
         self.costs += max(trials, key=lambda costs: sum(c.seconds for c in costs), default=[])
 
     def _output_bytes(self, instruction: _Instruction) -> float:
-        arrays = _arrays(instruction.shape)
+        arrays = _laid_out(instruction.shape)
         if instruction.opcode == "custom-call" and len(arrays) > 1 and arrays[-1][0] in ("s8", "u8"):
             arrays = arrays[:-1]  # a kernel's scratch workspace, not data it moves
-        return sum(_BYTES.get(dtype, 4) * math.prod(dims) for dtype, dims in arrays)
+        return sum(size for _, size, on_chip in arrays if not on_chip)
 
     def _compute(self, instruction: _Instruction, shapes: dict) -> tuple[str, float, float]:
         """(category, FLOPs, the FLOP/s they run at) of a non-collective instruction."""
