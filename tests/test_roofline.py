@@ -11,6 +11,7 @@ import pytest
 from jax.sharding import SingleDeviceSharding
 
 from unipr3d_jax.plan import roofline
+from unipr3d_jax.plan.compiled import not_kept
 from unipr3d_jax.plan.targets import GPU_EXTRA, TPU_EXTRA, compiler_installed, rates_of_device, resolve
 
 needs_tpu = pytest.mark.skipif(not compiler_installed("tpu"),
@@ -24,7 +25,8 @@ def _compiled(target_name: str, function, *shapes):
     target = resolve(target_name)
     here = SingleDeviceSharding(target.devices[0])
     args = [jax.ShapeDtypeStruct(shape, dtype, sharding=here) for shape, dtype in shapes]
-    return target, jax.jit(function).lower(*args).compile(dict(target.compiler_options))
+    with not_kept():  # a compile-only program cannot be read back from the persistent cache
+        return target, jax.jit(function).lower(*args).compile(dict(target.compiler_options))
 
 
 def _costs(target, compiled):
@@ -187,7 +189,8 @@ def test_an_all_reduce_costs_a_rings_traffic_over_the_devices_it_spans():
     target = resolve("h100:4")
     mesh = jax.sharding.Mesh(target.devices, ("data",), axis_types=(jax.sharding.AxisType.Auto,))
     rows = jax.ShapeDtypeStruct((4096, 8192), jnp.float32, sharding=NamedSharding(mesh, PartitionSpec("data")))
-    compiled = jax.jit(lambda x: x.sum(axis=0), out_shardings=NamedSharding(mesh, PartitionSpec())).lower(
-        rows).compile(dict(target.compiler_options))
+    with not_kept():
+        compiled = jax.jit(lambda x: x.sum(axis=0), out_shardings=NamedSharding(mesh, PartitionSpec())).lower(
+            rows).compile(dict(target.compiler_options))
     reduce, = [c for c in _costs(target, compiled) if c.category == roofline.COLLECTIVE]
     assert reduce.seconds == pytest.approx(2 * 3 / 4 * 8192 * 4 / target.interconnect_bandwidth)

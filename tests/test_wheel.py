@@ -75,7 +75,7 @@ def test_planner_reads_its_packaged_target_facts(installed):
     finished = _run(installed, "unipr3d-plan", "--config", "eval", "--target", "tpu9:1")
     assert finished.returncode == 2, finished.stderr[-2000:]
     assert "unknown chip 'tpu9'; known: ['v5e:<topology>', 'v5p:<topology>', 'v6e:<topology>', 'h100:<count>', " \
-           "'a100-80:<count>', 'rtx4090:<count>']" in finished.stderr.strip().splitlines()[-1]  # one line, exit 2
+           "'h200:<count>', 'a100-80:<count>', 'rtx4090:<count>']" in finished.stderr.strip().splitlines()[-1]  # one line, exit 2
 
 
 def test_eval_uses_its_packaged_defaults_on_precomputed_descriptors(installed):

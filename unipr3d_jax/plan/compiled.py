@@ -62,7 +62,7 @@ def compile_for(target: Target, program: Program) -> Verdict:
     start, lowered = time.perf_counter(), None
     try:
         lowered = program.function.lower(*program.args)
-        with _not_kept():
+        with not_kept():
             compiled = lowered.compile(dict(target.compiler_options))
     except Exception as error:  # XlaRuntimeError, or JAX's own refusals while lowering
         seconds = time.perf_counter() - start
@@ -92,7 +92,7 @@ def compile_for(target: Target, program: Program) -> Verdict:
 
 
 @contextlib.contextmanager
-def _not_kept():
+def not_kept():
     """No entry in JAX's persistent compilation cache (JAX_COMPILATION_CACHE_DIR, a run's config.compile_cache):
     a program compiled for compile-only devices cannot be read back from it (the read fails and warns), so writing
     one would only fill the disk."""
