@@ -28,7 +28,8 @@ from unipr3d_jax.plan.report import check_json_destination, plan, write_json
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "a training recipe (configs/seq5.py, seq5:bf16) or eval's "
                                           "config (configs/eval.py, eval)")
-_TARGET = flags.DEFINE_multi_string("target", None, "v5e:2x4, v5p:2x2x1, h100:8, a100-80:1, rtx4090:1 (repeatable)")
+_TARGET = flags.DEFINE_multi_string("target", None, "v5e:2x4, v5p:2x2x1, h100:8, h200:1, a100-80:1, rtx4090:1 "
+                                    "(repeatable)")
 _BATCH = flags.DEFINE_integer("batch-size", None, "global batch to compile (default: the config's)", lower_bound=1)
 _FIND = flags.DEFINE_boolean("find-batch", False, "also search for the largest batch that fits, by compiling")
 _REMAT = flags.DEFINE_boolean("find-remat", False, "for a train step: also compile it with each rematerialisation "
