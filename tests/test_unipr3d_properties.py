@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import traverse_util
 
 from unipr3d_jax import init_unipr3d, merge_lora, tiny_unipr3d
 from unipr3d_jax.model import inference_form
@@ -106,6 +107,21 @@ def test_the_inference_form_folds_the_adapters_and_describes_the_same(model_and_
     np.testing.assert_allclose(jax.jit(described_model.apply)(described, images),
                                jax.jit(model.apply)(variables, images), atol=1e-5)
     assert inference_form(described_model, described) == (described_model, described)
+
+
+def test_the_inference_form_stores_the_weights_its_bfloat16_layers_cast():
+    """Dense and convolution layers computing in bfloat16 get their kernels and biases stored in it (each cast them
+    on every call); norms and the float32 heads keep theirs; the descriptors are the same."""
+    model, variables = init_unipr3d(tiny_unipr3d(lora_rank=0, compute_dtype="bfloat16"), jax.random.key(3))
+    described_model, described = inference_form(model, variables)
+    stored = {"/".join(path): leaf.dtype for path, leaf in traverse_util.flatten_dict(described["params"]).items()}
+    assert stored["aggregator/frame_blocks_0/attn/qkv/kernel"] == jnp.bfloat16
+    assert stored["aggregator/patch_embed/patch_embed/proj/kernel"] == jnp.bfloat16  # DINOv2's patch convolution
+    assert stored["aggregator/frame_blocks_0/norm1/scale"] == jnp.float32
+    assert all(dtype == jnp.float32 for name, dtype in stored.items() if "salad_head" in name)
+    images = _images(2, 2, seed=7)
+    np.testing.assert_allclose(np.asarray(jax.jit(described_model.apply)(described, images), np.float32),
+                               np.asarray(jax.jit(model.apply)(variables, images), np.float32), atol=1e-6, rtol=0)
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from flax import traverse_util
 from unipr3d_jax.backbone import VGGTBackbone
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig
 from unipr3d_jax.heads import SaladHead
-from unipr3d_jax.lora import fold_adapters
+from unipr3d_jax.lora import LoRADense, fold_adapters
 
 
 def check_frame_mask(frame_mask, batch: int, frames: int):
@@ -82,9 +82,7 @@ def init_unipr3d(config: UniPR3DConfig, rng, frames: int = 2, loaded: tuple[tupl
     They are not drawn, only shaped (jax.ShapeDtypeStruct leaves): the program computes just the others (at full
     size the aggregator is 909 of the model's 919 million parameters). The others get the values a whole init gives.
     """
-    grid = math.isqrt(config.heads.num_clusters // frames) + 1  # enough patch tokens for the dustbin
-    side = grid * config.backbone.patch_size
-    images = jnp.zeros((1, frames, side, side, 3), jnp.float32)
+    images = _smallest_images(config, frames)
     # The variables do not depend on how attention is computed: XLA's, which builds for any platform and batch.
     shaping = UniPR3D(config.replace(attention_implementation="xla"))
     shaped = {}  # the loaded leaves' shapes, seen while tracing
@@ -129,9 +127,40 @@ def merge_lora(model: UniPR3D, variables: dict) -> dict:
 
 
 def inference_form(model: UniPR3D, variables: dict) -> tuple[UniPR3D, dict]:
-    """The model and variables that describe places: a model's LoRA adapters folded into their base kernels (what
-    loralib's eval mode computes), so that a forward pass has no adapter matmuls and no adapter-sized activations
-    to write; a model without adapters as it is."""
-    if model.config.backbone.lora is None:
+    """The model and variables that describe places, giving the descriptors `model.apply(variables, ...)` gives
+    without work a forward pass would repeat on every call: LoRA adapters folded into their base kernels (what
+    loralib's eval mode computes: no adapter matmuls, no adapter-sized activations), and the kernels and biases of
+    the layers that compute in the compute dtype stored in it (each casts them on every call; the same values)."""
+    if model.config.backbone.lora is not None:
+        model, variables = UniPR3D(model.config.replace(lora_rank=0)), merge_lora(model, variables)
+    dtype = jnp.dtype(model.config.backbone.compute_dtype)
+    if dtype == jnp.float32:
         return model, variables
-    return UniPR3D(model.config.replace(lora_rank=0)), merge_lora(model, variables)
+    casting = _layers_computing_in(model, variables, dtype)
+    params = {path: leaf.astype(dtype) if path[:-1] in casting and path[-1] in ("kernel", "bias") else leaf
+              for path, leaf in traverse_util.flatten_dict(variables["params"]).items()}
+    return model, {**variables, "params": traverse_util.unflatten_dict(params)}
+
+
+def _layers_computing_in(model: UniPR3D, variables: dict, dtype) -> set[tuple[str, ...]]:
+    """The module paths of the model's dense and convolution layers that cast their weights to `dtype`, seen while
+    tracing one forward pass (no computation)."""
+    found = set()
+
+    def record(call, args, kwargs, context):
+        layer = context.module
+        if (context.method_name == "__call__" and isinstance(layer, (LoRADense, nn.Conv))
+                and jnp.dtype(layer.dtype) == dtype):
+            found.add(layer.path)
+        return call(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+        jax.eval_shape(lambda v: model.apply(v, _smallest_images(model.config)), variables)
+    return found
+
+
+def _smallest_images(config: UniPR3DConfig, frames: int = 2) -> jax.Array:
+    """Zero images just large enough for every part of the model (the heads' dustbin needs enough patch tokens)."""
+    grid = math.isqrt(config.heads.num_clusters // frames) + 1
+    side = grid * config.backbone.patch_size
+    return jnp.zeros((1, frames, side, side, 3), jnp.float32)
