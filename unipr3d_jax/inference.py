@@ -164,7 +164,7 @@ def compiled_programs(model, mesh) -> dict:
 
 class Describer:
     """Descriptors (N, D) of items with one model, on every device of `mesh` (default: all devices, data axis).
-    It runs the model in its `model.inference_form` (LoRA adapters folded into the kernels).
+    It runs the model in its `model.inference_form` (LoRA folded in, bfloat16 layers' weights stored cast).
 
     `batch_size` items run at a time, rounded up to a multiple of the data axis. The variables are laid out on the
     mesh (replicated, or split over its model axis). With `projection` (`retrieval.projection`), the descriptors
