@@ -154,8 +154,9 @@ def _layers_computing_in(model: UniPR3D, variables: dict, dtype) -> set[tuple[st
             found.add(layer.path)
         return call(*args, **kwargs)
 
+    shaping = UniPR3D(model.config.replace(attention_implementation="xla"))  # any platform: the layers are the same
     with nn.intercept_methods(record):
-        jax.eval_shape(lambda v: model.apply(v, _smallest_images(model.config)), variables)
+        jax.eval_shape(lambda v: shaping.apply(v, _smallest_images(model.config)), variables)
     return found
 
 
