@@ -56,3 +56,12 @@ def pytest_collection_modifyitems(items):
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def gcs(tmp_path_factory):
+    """A Cloud Storage server on 127.0.0.1 for this test process (tests/gcs_server.py)."""
+    from gcs_server import running_server
+
+    with running_server(tmp_path_factory.mktemp("gcs")) as server:
+        yield server

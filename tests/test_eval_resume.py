@@ -103,3 +103,44 @@ def test_a_killed_evaluation_resumes_to_the_same_results_and_refuses_other_setti
     again = subprocess.run(_command(setup, killed, "--config.resume=False"), env=ONE_DEVICE, capture_output=True,
                            text=True)
     assert again.returncode == 0 and _results(killed)["described_items"] == total
+
+
+@pytest.mark.slow
+def test_an_evaluation_in_a_bucket_killed_in_its_database_pass_resumes_to_the_same_recall(setup, gcs, tmp_path):
+    from unipr3d_jax.locations import location
+
+    bucket = location(gcs.make_bucket("evaluations"))
+    env = jax_process_env()  # with the server's endpoint
+    straight = subprocess.run(_command(setup, tmp_path / "straight"), env=env, capture_output=True, text=True)
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    expected = _results(tmp_path / "straight")
+
+    workdir = bucket / "eval"
+    run = subprocess.Popen(_command(setup, workdir), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    while _done(workdir, "database") < 3 and run.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    run.send_signal(signal.SIGKILL)
+    assert run.wait() == -signal.SIGKILL, "the evaluation finished before it could be killed"
+    kept = _done(workdir, "database")
+    assert 3 <= kept < expected["num_database"]
+    chunks = sorted((workdir / f"{NAME}_database.npy.chunks").iterdir())
+    first = chunks[0].read_bytes()
+    chunks[0].write_bytes(first[:-4] + bytes(4))  # an object replaced under the resumed pass: refused
+    refused = subprocess.run(_command(setup, workdir), env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines()[-1].startswith(
+        f"error: {workdir}/{NAME}_database.npy: its first {kept} rows are not those {workdir}/{NAME}_database.npy"
+        ".progress.json recorded")
+    chunks[0].write_bytes(first)
+    resumed = subprocess.run(_command(setup, workdir), env=env, capture_output=True, text=True, cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    got = json.loads((workdir / "results.json").read_text())[NAME]
+    assert got["resumed_items"] == kept and got["described_items"] == expected["described_items"] - kept
+    assert {k: v for k, v in got.items() if k.startswith("R@")} == {
+        k: v for k, v in expected.items() if k.startswith("R@")}
+    with (workdir / f"{NAME}_predictions.npz").open("rb") as f, np.load(f) as a, \
+            np.load(tmp_path / "straight" / f"{NAME}_predictions.npz") as b:
+        np.testing.assert_array_equal(a["predictions"], b["predictions"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["straight"]  # no local "gs:" folder

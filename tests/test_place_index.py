@@ -177,8 +177,38 @@ class _Killed(Exception):
     pass
 
 
+@pytest.mark.slow
+def test_an_index_of_photos_in_a_bucket_built_into_the_bucket_appended_to_and_queried(setup, gcs, tmp_path,
+                                                                                     monkeypatch, capsys):
+    from unipr3d_jax.locations import location
+
+    root, bucket = setup, location(gcs.make_bucket("places"))
+    for folder in ("walk1", "walk2", "new"):
+        for image in sorted((root / folder).iterdir()):
+            (bucket / "photos" / folder / image.name).write_bytes(image.read_bytes())
+        (bucket / f"{folder}.csv").write_bytes((root / f"{folder}.csv").read_bytes())
+    monkeypatch.chdir(tmp_path)  # where a URL taken for a local path would make a folder "gs:"
+    in_bucket = ["--index", f"{bucket}/index", "--checkpoint", str(root / "model"), "--image-size", SIZE]
+    local = ["--index", str(tmp_path / "local"), "--checkpoint", str(root / "model"), "--image-size", SIZE]
+    for walk in ("walk1", "walk2"):
+        assert main(["build", "--images", f"{bucket}/photos/{walk}", "--positions", f"{bucket}/{walk}.csv",
+                     *in_bucket]) == 0
+        assert main(["build", "--images", str(root / walk), *local]) == 0
+    assert "10 items (4 added)" in capsys.readouterr().out
+    (meta, descriptors), (_, expected) = read_index(bucket / "index"), read_index(tmp_path / "local")
+    np.testing.assert_array_equal(descriptors, expected)  # the same program on the same inputs
+    assert [e["item"] for e in meta["entries"]][:2] == [[f"{bucket}/photos/walk1/walk1_00{i}.jpg"] for i in (0, 1)]
+    assert sorted(p.name for p in (bucket / "index").iterdir()) == ["descriptors-1.npy", "index.json"]
+    assert main(["query", "--images", f"{bucket}/photos/new", "--positions", f"{bucket}/new.csv", "--top-k", "3",
+                 "--index", f"{bucket}/index"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("  1. gs://places/photos/walk") == 2 and " m away" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["local"]
+
+
 @pytest.mark.parametrize("killed_at", ["descriptors written", "index written", "old descriptors removed"])
 def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, monkeypatch, killed_at):
+    import unipr3d_jax.locations as locations
     import unipr3d_jax.place_index.storage as place_index
 
     identity = {"model": "m"}
@@ -198,7 +228,7 @@ def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, 
     def unlink(self, *args):
         raise _Killed
 
-    monkeypatch.setattr(place_index.os, "replace", replace)
+    monkeypatch.setattr(locations.os, "replace", replace)
     if killed_at == "old descriptors removed":
         monkeypatch.setattr(Path, "unlink", unlink)
     with pytest.raises(_Killed):

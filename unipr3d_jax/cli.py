@@ -4,6 +4,7 @@
     --batch-size N      items per batch (config key batch_size)
     --checkpoint PATH   a model directory or a PyTorch checkpoint
     --workdir DIR       where a command keeps what it writes
+    PATH, DIR           a local path or a gs://bucket/... URL (`locations`); any other scheme:// is refused
     --compile-cache DIR compiled programs kept for the next run (config key compile_cache)
 """
 
@@ -22,6 +23,16 @@ def image_size(text: str) -> tuple[int, int]:
     if height < 1 or width < 1:
         raise argparse.ArgumentTypeError(f"expected a positive height and width, got {text!r}")
     return height, width
+
+
+def location_argument(text: str):
+    """A path option's value as a location (a local path, or a gs:// URL); argparse names the option."""
+    from unipr3d_jax.locations import LocationError, location
+
+    try:
+        return location(text, "")
+    except LocationError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix(": ")) from None
 
 
 def exit_at_once(message: str) -> None:

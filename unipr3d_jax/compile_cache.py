@@ -13,6 +13,8 @@ from pathlib import Path
 import jax
 from jax.experimental.compilation_cache import compilation_cache
 
+from unipr3d_jax.locations import is_bucket, location
+
 DEFAULT_FOLDER = "~/.cache/unipr3d_jax/compiled"
 
 
@@ -33,21 +35,22 @@ def processor_key() -> str:
 
 
 def enable(folder: str, setting: str) -> Path | None:
-    """Compiled programs cached under `folder`/<processor key> (created); "" turns the cache off. Returns the
-    folder used."""
+    """Compiled programs cached under `folder`/<processor key> (created; a local folder or a gs:// URL, which JAX's
+    cache writes through epath too); "" turns the cache off. Returns the folder used."""
     if not isinstance(folder, str):
         raise ValueError(f"{setting}: expected a folder, or '' for no cache, got {folder!r}")
     if not folder:
         jax.config.update("jax_enable_compilation_cache", False)
         compilation_cache.reset_cache()
         return None
-    path = Path(folder).expanduser() / processor_key()
+    path = location(folder, setting)
+    path = (path if is_bucket(path) else path.expanduser()) / processor_key()
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise OSError(f"{setting}: cannot create the compilation cache {path} ({error}); set it to another folder, "
                       "or to '' for no cache") from error
     jax.config.update("jax_enable_compilation_cache", True)
-    compilation_cache.set_cache_dir(str(path))
+    compilation_cache.set_cache_dir(os.fspath(path))
     compilation_cache.reset_cache()  # JAX opens its cache once: a folder set after earlier compiles takes effect
     return path

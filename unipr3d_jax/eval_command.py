@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -40,6 +39,7 @@ from unipr3d_jax.evaluation import (
     write_prediction_images,
 )
 from unipr3d_jax.inference import Describer
+from unipr3d_jax.locations import atomic_write, local_file, location
 from unipr3d_jax.provenance import content_digest, weights_fingerprint
 from unipr3d_jax.retrieval.projection import ProjectionSettings, load_projection
 from unipr3d_jax.sharding import initialize_distributed
@@ -95,7 +95,7 @@ def run(config) -> dict:
     """The evaluations of `config`; their metrics on process 0 (other processes return an empty dict)."""
     initialize_distributed(config.distributed)
     compile_cache.enable(config.compile_cache, "config.compile_cache")
-    workdir = Path(config.workdir)
+    workdir = location(config.workdir, "config.workdir")
     lead = jax.process_index() == 0
     if lead:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -103,7 +103,7 @@ def run(config) -> dict:
     if config.descriptors:
         if len(runs) != 1:
             raise ValueError("--config.descriptors scores one dataset at a time")
-        with np.load(config.descriptors) as given:
+        with local_file(location(config.descriptors, "config.descriptors")) as local, np.load(local) as given:
             precomputed = {"database": given["database"], "queries": given["queries"]}
     else:
         describer, resume_settings = _describer(config)
@@ -124,8 +124,8 @@ def run(config) -> dict:
                                       {"rounded_batch_size": describer.batch_size})
         if not lead:
             continue
-        np.savez(workdir / f"{result_name}_predictions.npz", predictions=outcome["predictions"],
-                 distances=outcome["distances"])
+        atomic_write(workdir / f"{result_name}_predictions.npz", lambda f: np.savez(
+            f, predictions=outcome["predictions"], distances=outcome["distances"]))
         if name == "msls_challenge":
             write_challenge_submission(workdir / "msls_challenge_submission.txt", places, outcome["predictions"])
         results[result_name] = dict(outcome["metrics"], seconds=time.perf_counter() - start)

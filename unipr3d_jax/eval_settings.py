@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from unipr3d_jax.config import ATTENTION_IMPLEMENTATIONS
 from unipr3d_jax.data.registry import DATASETS
+from unipr3d_jax.locations import LocationError, is_bucket, location
 from unipr3d_jax.retrieval import STORE_DTYPES
 from unipr3d_jax.retrieval.approximate import IndexSettings
 from unipr3d_jax.retrieval.projection import ProjectionSettings
@@ -21,6 +22,30 @@ def search_settings(config) -> tuple[SearchSettings, ProjectionSettings]:
     return (SearchSettings(config.search_mode, config.search_backend, config.chunk_size,
                            IndexSettings(**config.index.to_dict())),
             ProjectionSettings(**config.projection.to_dict()))
+
+
+# Read and written anywhere (a local path or gs://); the datasets' own folders are read from a local disk or a mount.
+ANY_LOCATION = ("workdir", "checkpoint", "projection.file", "descriptors", "compile_cache")
+LOCAL_FOLDERS = ("data_root", "database_folder", "queries_folder")
+
+
+def _location_problems(config) -> list[str]:
+    problems = []
+    for key in ANY_LOCATION + LOCAL_FOLDERS:
+        value = config
+        for part in key.split("."):
+            value = value[part]
+        if not value or str(value).startswith("hf://"):
+            continue
+        try:
+            found = location(value, f"config.{key}")
+        except LocationError as error:
+            problems.append(str(error))
+            continue
+        if key in LOCAL_FOLDERS and is_bucket(found):
+            problems.append(f"config.{key}: {value}: a dataset folder is read from a local disk or a mount (Cloud "
+                            "Storage FUSE: docs/datasets.md), not from a gs:// URL")
+    return problems
 
 
 def check_config(config) -> None:
@@ -62,5 +87,6 @@ def check_config(config) -> None:
         problems += [f"config.{problem}" for problem in search.problems() + projection.problems()]
     except TypeError as error:  # a key that the index or projection settings do not have
         problems.append(f"config.index / config.projection: {error}")
+    problems += _location_problems(config)
     if problems:
         raise ValueError("; ".join(problems))

@@ -23,6 +23,7 @@ from unipr3d_jax.retrieval.projection import ProjectionSettings, project_rows, s
 from unipr3d_jax.retrieval.searcher import SearchSettings
 from unipr3d_jax.retrieval.sharded import (DatabaseShard, check_finite_shard, from_process_zero, search_shards,
                                            shard_projection, shard_store_path, together)
+from unipr3d_jax.locations import atomic_write
 from unipr3d_jax.match_grids import write_match_grid
 
 
@@ -161,7 +162,7 @@ def write_challenge_submission(path: Path, places: PlaceSet, predictions: np.nda
         return ",".join(Path(p).stem for p in item)
 
     lines = [" ".join([key(q)] + [key(places.database[j]) for j in row]) for q, row in zip(places.queries, predictions)]
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write(path, lambda f: f.write(("\n".join(lines) + "\n").encode()))
 
 
 def format_table(results: dict, ks) -> str:
@@ -175,6 +176,4 @@ def format_table(results: dict, ks) -> str:
 
 def save_results(workdir: Path, results: dict) -> None:
     workdir.mkdir(parents=True, exist_ok=True)
-    staging = workdir / "results.json.partial"
-    staging.write_text(json.dumps(results, indent=2) + "\n")
-    staging.replace(workdir / "results.json")
+    atomic_write(workdir / "results.json", lambda f: f.write((json.dumps(results, indent=2) + "\n").encode()))

@@ -32,7 +32,7 @@ from unipr3d_jax.backbone import encode_frames
 from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD, to_iterator
 from unipr3d_jax.model import inference_form
 from unipr3d_jax.pass_progress import PassProgress, agreed_start
-from unipr3d_jax.retrieval import DescriptorStore
+from unipr3d_jax.retrieval import open_store
 from unipr3d_jax.retrieval.projection import Projection
 from unipr3d_jax.retrieval.sharded import DatabaseShard, owned_items, shard_store_path
 from unipr3d_jax.sharding import (batch_sharding, data_axis_size, make_mesh, process_rows, put_on_mesh,
@@ -309,7 +309,7 @@ class _Output:
         if store_path is not None and (kept is not None or jax.process_index() == 0):
             total, rows = (len(kept), int((kept < resumed).sum())) if kept is not None else (count, resumed)
             digest = None if progress is None else progress.digest_at(resumed, rows)
-            self.store = DescriptorStore(store_path, total, dim, dtype, rows, digest)
+            self.store = open_store(store_path, total, dim, dtype, rows, digest)
         self.count = count
 
     def record(self, progress: PassProgress, done: int) -> None:

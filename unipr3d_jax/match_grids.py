@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from unipr3d_jax.data.decode import read_rgb
+from unipr3d_jax.locations import atomic_write
 
 TILE_WH = (224, 168)
 BORDER = 6
@@ -29,6 +30,8 @@ def write_match_grid(path: Path, query_image: str, match_images: Sequence[str],
         tile = cv2.resize(read_rgb(source), TILE_WH, interpolation=cv2.INTER_AREA)
         tiles.append(cv2.copyMakeBorder(tile, BORDER, BORDER, BORDER, BORDER, cv2.BORDER_CONSTANT,
                                         value=border_colour(verdict)))
+    encoded, jpeg = cv2.imencode(".jpg", np.concatenate(tiles, axis=1)[..., ::-1])
+    if not encoded:
+        raise OSError(f"{path}: cannot encode the image")
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.concatenate(tiles, axis=1)[..., ::-1]):
-        raise OSError(f"{path}: cannot write the image")
+    atomic_write(path, lambda f: f.write(jpeg.tobytes()))

@@ -3,10 +3,10 @@
 `<store>.progress.json` holds what the pass's descriptors depend on (its settings and the identity of its inputs,
 compared whole), settings derived from the machine (recorded, not compared), how many items (whole batches, in
 order) the store holds, and the sha256 of the store's rows up to there. It is replaced atomically after each batch
-is flushed to the store, so a pass killed at any point continues from its first incomplete batch. A resume is
-refused, naming the file and what differs, where the settings or inputs changed, where the record cannot be read,
-or where the store does not hold exactly the rows the record counts (cut short, extended, changed, or a record
-ahead of its store): no row that was never written is ever scored.
+is flushed to the store (in a bucket: uploaded whole, after the store's new chunk), so a pass killed at any point
+continues from its first incomplete batch. A resume is refused, naming the file and what differs, where the settings
+or inputs changed, where the record cannot be read, or where the store does not hold exactly the rows the record
+counts (cut short, extended, changed, or a record ahead of its store): no row that was never written is ever scored.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from pathlib import Path
 
 import jax
 import numpy as np
 
-from unipr3d_jax.retrieval.store import prefix_digest
+from unipr3d_jax.locations import atomic_write, location
+from unipr3d_jax.retrieval.store import prefix_digest, store_exists
 
 PROGRESS_SUFFIX = ".progress.json"
 REMEDY = "choose another workdir, or pass --config.resume=False to describe again"
@@ -35,20 +35,20 @@ class PassProgress:
 
     def __init__(self, store_path: str | os.PathLike, settings: dict, resume: bool = True,
                  derived: dict | None = None):
-        self.store = Path(store_path)
+        self.store = location(store_path, "store")
         self.path = self.store.with_name(self.store.name + PROGRESS_SUFFIX)
         self.settings, self.resume, self.derived = settings, resume, dict(derived or {})
         self._proven = (0, 0, hashlib.sha256())  # (items, rows, sha256 of those rows) proved by items_done
         self._proved_for: int | None = None  # the item count items_done proved the store for
-        self._parts: dict[Path, PassProgress] = {}
+        self._parts: dict[str, PassProgress] = {}
 
     def at(self, store_path: str | os.PathLike) -> "PassProgress":
         """The same pass's record for another store (a process's own part of a split store): one object per
         store, so what it proved is proved once."""
-        path = Path(store_path)
-        if path == self.store:
+        path = location(store_path, "store")
+        if os.fspath(path) == os.fspath(self.store):
             return self
-        return self._parts.setdefault(path, PassProgress(path, self.settings, self.resume, self.derived))
+        return self._parts.setdefault(os.fspath(path), PassProgress(path, self.settings, self.resume, self.derived))
 
     def recorded_settings(self) -> dict | None:
         """The settings the record was written with (None without one); ResumeRefused for a damaged record."""
@@ -58,7 +58,7 @@ class PassProgress:
         """How many of the pass's `count` items an earlier run provably left in the store: 0 without a record or
         store (or with `resume` off). Raises ResumeRefused for other settings, a damaged record, or a store that
         does not hold the rows the record counts."""
-        if not self.resume or not self.path.is_file() or not self.store.is_file():
+        if not self.resume or not self.path.is_file() or not store_exists(self.store):
             return 0
         if self._proved_for == count:
             return self._proven[0]
@@ -90,10 +90,9 @@ class PassProgress:
     def record(self, count: int, done: int, rows: int, digest) -> None:
         """Records that the store holds the pass's first `done` items as its first `rows` rows, whose sha256
         object is `digest`."""
-        partial = self.path.with_name(f"{self.path.name}.partial-{os.getpid()}")
-        partial.write_text(json.dumps({"settings": dict(self.settings, items=count), "derived": self.derived,
-                                       "done": done, "rows": rows, "rows_sha256": digest.hexdigest()}) + "\n")
-        os.replace(partial, self.path)
+        record = {"settings": dict(self.settings, items=count), "derived": self.derived, "done": done, "rows": rows,
+                  "rows_sha256": digest.hexdigest()}
+        atomic_write(self.path, lambda f: f.write(json.dumps(record).encode() + b"\n"))
 
     def _prefix_digest(self, rows: int):
         try:

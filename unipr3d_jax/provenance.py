@@ -1,9 +1,10 @@
-"""What a stored result was computed from, recorded as what it is rather than by name: input files by path, size
-and modification time, an ordered list of items by its digest, a model by its weights, a small file by its bytes.
+"""What a stored result was computed from, recorded as what it is rather than by name: input files by path, size and
+modification time (in a bucket: size and the object's generation), an ordered list of items by its digest, a model
+by its weights, a small file by its bytes.
 
 A file's identity is one `stat` (no read): about 9 s per million images on a local disk here, more on a network
-mount (benchmarks/provenance.py). An edit that keeps a file's size and its modification time to the nanosecond
-is not seen.
+mount (benchmarks/provenance.py). An edit that keeps a file's size and its modification time to the nanosecond is
+not seen.
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from unipr3d_jax.locations import file_identity, location, under
 
 READ_CHUNK = 1 << 24
 
@@ -33,8 +35,8 @@ def files_digest(items: Iterable[Sequence[str]], root: str | os.PathLike = "") -
             if name in seen:
                 continue
             seen.add(name)
-            stat = os.stat(Path(root, name))
-            digest.update(f"{name}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+            identity = file_identity(under(root, name))
+            digest.update(f"{name}\0{identity}\n".encode())
     return digest.hexdigest()
 
 
@@ -54,7 +56,7 @@ def weights_fingerprint(variables) -> str:
 def content_digest(path: str | os.PathLike, digest=None) -> str:
     """The hex digest (sha256 unless another hashlib object is given) of a file's bytes, read in 16 MiB chunks."""
     digest = hashlib.sha256() if digest is None else digest
-    with open(path, "rb") as f:
+    with location(path, "file").open("rb") as f:
         while chunk := f.read(READ_CHUNK):
             digest.update(chunk)
     return digest.hexdigest()

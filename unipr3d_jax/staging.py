@@ -15,7 +15,7 @@ def staging_path(out: Path) -> Path:
     this machine (killed part way) are removed first, so a later write keeps nothing of them."""
     for left in out.parent.glob(f".{glob.escape(out.name)}.partial-*"):
         pid = left.name.rpartition(".partial-")[2].split("-")[0]
-        if not pid.isdigit() or (int(pid) != os.getpid() and _running(int(pid))):
+        if not pid.isdigit() or (int(pid) != os.getpid() and running(int(pid))):
             continue
         if left.is_dir():
             shutil.rmtree(left, ignore_errors=True)
@@ -40,7 +40,8 @@ def remove_staging(staging: Path, settle_s: float = 1.0, limit_s: float = 10.0) 
             return False
 
 
-def _running(pid: int) -> bool:
+def running(pid: int) -> bool:
+    """Whether a process `pid` is running on this machine."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import io
 import os
-from pathlib import Path
 
 import imagesize
 import numpy as np
 
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.locations import location
 
 _JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
 # Pillow's decompression-bomb limit: a small file can declare a huge image; refused before it is decoded.
@@ -24,11 +24,11 @@ MAX_PIXELS_VARIABLE = "UNIPR3D_MAX_IMAGE_PIXELS"
 
 def read_rgb(path: str | os.PathLike, min_side: int = 1) -> np.ndarray:
     """uint8 (H, W, 3) RGB of an image file (see `decode_rgb`)."""
-    path = Path(path)
+    path = location(path, "image")
     try:
         data = path.read_bytes()
     except OSError as error:
-        raise DatasetError(f"{path}: cannot read ({error.strerror})") from error
+        raise DatasetError(f"{path}: cannot read ({error.strerror or error})") from error
     return decode_rgb(data, path, min_side)
 
 

@@ -24,6 +24,7 @@ from unipr3d_jax.data.decode import load_rgb
 from unipr3d_jax.data.image_records import RecordImages
 from unipr3d_jax.data.msls import SequenceTrainingSet
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.locations import under
 
 
 # grain reads 500 elements ahead by default, an element being a whole batch here: tens of GB at 392x518.
@@ -51,7 +52,7 @@ class LoadFrames:
         if isinstance(self.root, RecordImages):
             frames = [self.root.load_rgb(p, self.size_hw) for p in paths]
         else:
-            frames = [load_rgb(self.root / p, self.size_hw) for p in paths]
+            frames = [load_rgb(under(self.root, p), self.size_hw) for p in paths]
         if self.augment:
             frames = [rand_augment(f, rng) for f in frames]
         return np.stack(frames)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 
@@ -15,7 +16,9 @@ def read_csv(path: Path, required: tuple[str, ...]) -> dict[str, list[str]]:
     """Columns of a CSV as lists of strings; raises if the file or a required column is missing."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing")
-    with open(path, newline="", encoding="utf-8-sig") as f:  # a byte-order mark, as spreadsheets write, is dropped
+    with path.open("rb") as raw:  # a local file or a bucket object; a byte-order mark (spreadsheets) is dropped
+        text = raw.read().decode("utf-8-sig")
+    with io.StringIO(text, newline="") as f:
         reader = csv.DictReader(f)
         header = reader.fieldnames or []
         missing = [c for c in required if c not in header]

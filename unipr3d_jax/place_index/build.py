@@ -27,7 +27,7 @@ def build(args) -> int:
     each appends to what the last left."""
     import jax
 
-    lock = FolderLock(Path(args.index), BUILD_LOCK, "a running place index build",
+    lock = FolderLock(args.index, BUILD_LOCK, "a running place index build",
                       "wait for it to finish, then build again to append")
     try:
         together(lambda: lock.acquire() if jax.process_index() == 0 else None, jax.process_count() > 1)
@@ -85,7 +85,7 @@ def _build(args) -> int:
     process, processes = jax.process_index(), jax.process_count()
     split, lead = processes > 1, process == 0
     model, variables = load_unipr3d(args.checkpoint, attention_implementation=args.attention)
-    index = Path(args.index)
+    index = args.index
     old, old_parts = read_parts(index) if (index / INDEX_FILE).is_file() else (None, None)
     if old is not None and len(old_parts) != processes:
         raise ValueError(f"{index}: built by {len(old_parts)} process(es); append to it with as many (this build "
@@ -96,7 +96,7 @@ def _build(args) -> int:
     if lead:
         remove_other_counts(index, processes)
     # Process 0 writes a video's frames; the others go on once they are there.
-    frames = together(lambda: list_frames(Path(args.images), index / "frames", args.video_stride, write=lead), split)
+    frames = together(lambda: list_frames(args.images, index / "frames", args.video_stride, write=lead), split)
     positions = positions_of(frames, args.positions)
     items = make_items(frames, args.sequence_length)
     generation = 0 if old is None else old.get("generation", 0) + 1

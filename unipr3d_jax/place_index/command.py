@@ -7,7 +7,7 @@ import math
 import sys
 
 from unipr3d_jax.cli import (add_attention, add_batch_size, add_compile_cache, add_image_size, exit_at_once,
-                             positive_float, positive_int)
+                             location_argument, positive_float, positive_int)
 from unipr3d_jax.data.pipelines import InputStalled
 from unipr3d_jax.retrieval.approximate import INDEX_KINDS, IndexSettings
 
@@ -49,8 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     for name in ("build", "query"):
         sub = commands.add_parser(name)
-        sub.add_argument("--images", required=True, help="folder of images (ordered by name) or a video")
-        sub.add_argument("--index", required=True, help="index directory")
+        sub.add_argument("--images", required=True, type=location_argument,
+                         help="folder of images (ordered by name) or a video")
+        sub.add_argument("--index", required=True, type=location_argument, help="index directory")
         sub.add_argument("--positions", help="CSV name,x,y (metres) or name,lat,lon (degrees) per image name; "
                          "default: the UTM of \"@\"-format file names, when every image has one")
         sub.add_argument("--video-stride", type=positive_int, default=10, help="keep every n-th video frame")
@@ -65,7 +66,8 @@ def _parser() -> argparse.ArgumentParser:
             sub.add_argument("--sequence-length", type=positive_int, default=1)
             add_image_size(sub, (392, 518))
             compact = sub.add_argument_group("compact descriptors (first build only; the index keeps them)")
-            compact.add_argument("--projection", help="a fitted projection file (eval.py writes them) to apply")
+            compact.add_argument("--projection", type=location_argument,
+                                 help="a fitted projection file (eval.py writes them) to apply")
             compact.add_argument("--projection-dim", type=positive_int, default=0,
                                  help="fit PCA to this many dimensions on the first build's descriptors")
             compact.add_argument("--whiten", action="store_true", help="whiten the fitted PCA")
@@ -80,7 +82,7 @@ def _parser() -> argparse.ArgumentParser:
             sub.add_argument("--top-k", type=positive_int, default=5)
             sub.add_argument("--nprobe", type=positive_int, help="IVF cells visited (default: the build's)")
             sub.add_argument("--ef-search", type=positive_int, help="HNSW candidates kept (default: the build's)")
-            sub.add_argument("--visualize", help="folder for one image grid per query")
+            sub.add_argument("--visualize", type=location_argument, help="folder for one image grid per query")
             sub.add_argument("--radius", type=positive_float, default=25.0, help="metres for a green border")
         several = sub.add_argument_group("several processes (one command each, over one shared index folder)")
         several.add_argument("--num-processes", type=positive_int, default=1)

@@ -3,12 +3,12 @@ items made of them."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from unipr3d_jax.data.records import DatasetError
 from unipr3d_jax.data.sequences import anchor_first
 from unipr3d_jax.data.vg_format import IMAGE_SUFFIXES
+from unipr3d_jax.locations import absolute, atomic_write, is_bucket
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv")
 
@@ -21,6 +21,8 @@ def list_frames(source: Path, frames_dir: Path, video_stride: int = 10, write: b
     if source.is_dir():
         frames = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     elif source.suffix.lower() in VIDEO_SUFFIXES:
+        if is_bucket(source):
+            raise DatasetError(f"{source}: a video is read from a local file; copy it out of the bucket first")
         capture = cv2.VideoCapture(str(source))
         if not capture.isOpened():
             raise DatasetError(f"{source}: cannot open the video")
@@ -40,7 +42,7 @@ def list_frames(source: Path, frames_dir: Path, video_stride: int = 10, write: b
         raise DatasetError(f"{source}: expected a folder of images or a video ({'/'.join(VIDEO_SUFFIXES)})")
     if not frames:
         raise DatasetError(f"{source}: no images found")
-    return [f.absolute() for f in frames]
+    return [absolute(f) for f in frames]
 
 
 def _write_if_changed(path: Path, encoded: bytes) -> None:
@@ -48,9 +50,7 @@ def _write_if_changed(path: Path, encoded: bytes) -> None:
     (size and modification time), which decides whether an interrupted build is continued (`pending`)."""
     if path.is_file() and path.stat().st_size == len(encoded) and path.read_bytes() == encoded:
         return
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(encoded)
-    os.replace(partial, path)
+    atomic_write(path, lambda f: f.write(encoded))
 
 
 def make_items(frames: list[Path], sequence_length: int) -> list[list[str]]:

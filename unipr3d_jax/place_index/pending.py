@@ -21,6 +21,7 @@ import numpy as np
 from unipr3d_jax.pass_progress import PROGRESS_SUFFIX, PassProgress, ResumeRefused
 from unipr3d_jax.place_index.storage import part_path
 from unipr3d_jax.provenance import files_digest, items_digest
+from unipr3d_jax.retrieval.store import remove_store
 
 PENDING_FILE = "pending.npy"
 _PENDING_NAME = re.compile(r"pending(\.process-\d+-of-\d+)?\.npy(" + re.escape(PROGRESS_SUFFIX) + ")?")
@@ -37,8 +38,8 @@ class PendingBuild:
 
     def remove(self) -> None:
         """Removes this process's pending part (after the commit: a kill before keeps them)."""
-        for path in (self.own.path, self.own.store):
-            path.unlink(missing_ok=True)
+        self.own.path.unlink(missing_ok=True)
+        remove_store(self.own.store)
 
 
 def pending_build(index: Path, settings: dict, items: list[list[str]], process: int, processes: int) -> PendingBuild:

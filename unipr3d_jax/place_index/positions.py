@@ -8,6 +8,7 @@ from pathlib import Path
 from unipr3d_jax.data.records import DatasetError
 from unipr3d_jax.data.tables import as_numbers, read_csv
 from unipr3d_jax.data.vg_format import VG_NAME_FIELDS, utm_of
+from unipr3d_jax.locations import location
 
 EARTH_RADIUS = 6371000.0
 
@@ -33,7 +34,7 @@ def positions_of(frames: list[Path], csv: str | None) -> dict[str, tuple[float, 
     """Positions by image name: from the CSV when one is given, else the UTM in "@"-format file names when every
     frame has one (unipr3d_jax.data.vg_format), else none."""
     if csv:
-        return read_positions(Path(csv))
+        return read_positions(location(csv, "--positions"))
     if not all(len(f.name.split("@")) == VG_NAME_FIELDS for f in frames):
         return {}
     return {f.name: tuple(xy) for f, xy in zip(frames, utm_of([str(f) for f in frames]).tolist())}

@@ -69,7 +69,7 @@ def query(args) -> int:
     from unipr3d_jax import load_unipr3d
 
     lead = jax.process_index() == 0
-    index = Path(args.index)
+    index = args.index
     meta, parts = read_parts(index)
     own = _own_parts(parts, args)
     searchers = together(lambda: _searchers([parts[p] for p in own], args), jax.process_count() > 1)
@@ -77,7 +77,7 @@ def query(args) -> int:
     model, variables = load_unipr3d(args.checkpoint or identity["checkpoint"], attention_implementation=args.attention)
     if model_identity(model, variables) != identity["model"]:
         raise ValueError(f"{index} was built by another model; query it with the same checkpoint")
-    frames = together(lambda: list_frames(Path(args.images), Path(args.visualize or index) / "query_frames",
+    frames = together(lambda: list_frames(args.images, (args.visualize or index) / "query_frames",
                                           args.video_stride, write=lead), jax.process_count() > 1)
     items = make_items(frames, identity["sequence_length"])
     projection = load_projection(index / meta["projection"]) if meta.get("projection") else None
@@ -101,6 +101,6 @@ def query(args) -> int:
             matches = [meta["entries"][j] for j in neighbours[q]]
             correct = [None if here is None or m["position"] is None else math.dist(here, m["position"]) <= args.radius
                        for m in matches]
-            write_match_grid(Path(args.visualize) / f"{Path(item[0]).stem}_matches.jpg", item[0],
+            write_match_grid(args.visualize / f"{Path(item[0]).stem}_matches.jpg", item[0],
                              [m["item"][0] for m in matches], correct)
     return 0

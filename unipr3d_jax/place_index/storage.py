@@ -1,17 +1,17 @@
 """A place index's files: `index.json` (identity, entries, generation and the parts it names) and each process's
 part of a generation (descriptors, their entry numbers, an approximate index), every file written atomically and
-named by index.json only once it is complete."""
+named by index.json only once it is complete (in a bucket: each uploaded as one object)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.locations import atomic_write, load_array
 from unipr3d_jax.retrieval.approximate import ApproximateIndex, IndexSettings
 from unipr3d_jax.retrieval.projection import Projection, save_projection
 from unipr3d_jax.retrieval.sharded import shard_store_path
@@ -64,8 +64,8 @@ def write_meta(index: Path, identity: dict, entries: list, generation: int, proc
                approximate: IndexSettings = IndexSettings(), projection: Projection | None = None,
                build: str | None = None) -> None:
     """Writes the projection, then index.json naming every part of the generation and the `build` that made it
-    (`pending`), by an atomic rename: a build stopped at any point leaves the old index or the new one, never a
-    mix."""
+    (`pending`), atomically (a rename, or one object upload): a build stopped at any point leaves the old index
+    or the new one, never a mix."""
     meta = {"identity": identity, "entries": entries, "generation": generation, "projection": None,
             "parts": [_part_names(generation, p, processes, approximate) for p in range(processes)], "build": build}
     if projection is not None:  # the first build's, or the same again on an append
@@ -119,13 +119,14 @@ def read_parts(index: Path) -> tuple[dict, list[IndexPart]]:
 
 def _read_array(path: Path, meta_path: Path) -> np.ndarray:
     try:
-        return np.load(path, mmap_mode="r")
+        return load_array(path)
     except (OSError, ValueError) as error:
         raise DatasetError(f"{path}: a part of {meta_path} cannot be read ({error})") from error
 
 
 def read_index(index: Path) -> tuple[dict, np.ndarray]:
-    """(index.json's contents, every descriptor in entry order: memory-mapped when one process built the index)."""
+    """(index.json's contents, every descriptor in entry order: memory-mapped when one process built a local
+    index)."""
     meta, parts = read_parts(index)
     if len(parts) == 1:
         return meta, parts[0].descriptors
@@ -134,11 +135,3 @@ def read_index(index: Path) -> tuple[dict, np.ndarray]:
         whole[part.items] = part.descriptors
     return meta, whole
 
-
-def atomic_write(path: Path, write) -> None:
-    staging = path.with_name(path.name + ".partial")
-    with open(staging, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(staging, path)

@@ -14,7 +14,7 @@ Ties go to the lower database index in every exact search, as a stable sort orde
 
 from unipr3d_jax.retrieval.exact import SEARCH_BACKENDS, brute_force_search, resident_search, search, search_backend
 from unipr3d_jax.retrieval.recall import recall_at_k
-from unipr3d_jax.retrieval.store import STORE_DTYPES, DescriptorStore
+from unipr3d_jax.retrieval.store import STORE_DTYPES, DescriptorStore, open_store
 
-__all__ = ["SEARCH_BACKENDS", "STORE_DTYPES", "DescriptorStore", "brute_force_search", "recall_at_k",
+__all__ = ["SEARCH_BACKENDS", "STORE_DTYPES", "DescriptorStore", "open_store", "brute_force_search", "recall_at_k",
            "resident_search", "search", "search_backend"]

@@ -11,11 +11,11 @@ import dataclasses
 import hashlib
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 
 from unipr3d_jax.cli import first_line
+from unipr3d_jax.locations import atomic_write, local_file, location
 from unipr3d_jax.retrieval.store import read_chunks
 
 INDEX_KINDS = ("exact", "ivf_flat", "ivf_pq", "hnsw")
@@ -145,27 +145,25 @@ class ApproximateIndex:
         return len(_faiss().serialize_index(self.index)) / max(self.rows, 1)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Writes the index and its build settings atomically (a partial file beside it, then renamed)."""
-        from safetensors.numpy import save_file
+        """Writes the index and its build settings atomically (`locations.atomic_write`)."""
+        from safetensors.numpy import save
 
-        path = Path(path)
+        path = location(path, "approximate index")
         serialised = _faiss().serialize_index(self.index)
         metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
                     "settings": json.dumps(dataclasses.asdict(self.settings)), "rows": str(self.rows),
                     "index_sha256": hashlib.sha256(serialised.tobytes()).hexdigest()}
-        partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-        save_file({"index": serialised}, str(partial), metadata=metadata)
-        os.replace(partial, path)
+        atomic_write(path, lambda f: f.write(save({"index": serialised}, metadata=metadata)))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ApproximateIndex":
         from safetensors import SafetensorError, safe_open
 
-        faiss, path = _faiss(), Path(path)
+        faiss, path = _faiss(), location(path, "approximate index")
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no index file there")
         try:
-            with safe_open(str(path), framework="numpy") as f:
+            with local_file(path) as local, safe_open(str(local), framework="numpy") as f:
                 metadata = f.metadata() or {}
                 serialised = f.get_tensor("index") if "index" in f.keys() else None
         except SafetensorError as error:

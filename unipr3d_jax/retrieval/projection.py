@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unipr3d_jax.retrieval.store import DescriptorStore, read_chunks
+from unipr3d_jax.locations import atomic_write, local_file, location
+from unipr3d_jax.retrieval.store import open_store, read_chunks
 
 FORMAT = "unipr3d-projection"
 FORMAT_VERSION = 1
@@ -125,27 +126,26 @@ def fit_projection(moments: Moments, dim: int, whiten: bool = False, normalize: 
 
 
 def save_projection(projection: Projection, path: str | os.PathLike) -> None:
-    """Writes the projection atomically (a partial file beside it, then renamed)."""
-    from safetensors.numpy import save_file
+    """Writes the projection atomically (`locations.atomic_write`)."""
+    from safetensors.numpy import save
 
-    path = Path(path)
+    path = location(path, "projection")
     metadata = {"format": FORMAT, "format_version": str(FORMAT_VERSION),
                 "settings": json.dumps({"whiten": projection.whiten, "normalize": projection.normalize,
                                         "samples": projection.samples})}
-    partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-    save_file({"mean": projection.mean, "components": projection.components,
-               "variances": np.asarray(projection.variances, np.float64)}, str(partial), metadata=metadata)
-    os.replace(partial, path)
+    tensors = {"mean": projection.mean, "components": projection.components,
+               "variances": np.asarray(projection.variances, np.float64)}
+    atomic_write(path, lambda f: f.write(save(tensors, metadata=metadata)))
 
 
 def load_projection(path: str | os.PathLike) -> Projection:
     from safetensors import SafetensorError, safe_open
 
-    path = Path(path)
+    path = location(path, "projection")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no projection file there")
     try:
-        with safe_open(str(path), framework="numpy") as f:
+        with local_file(path) as local, safe_open(str(local), framework="numpy") as f:
             metadata = f.metadata() or {}
             tensors = {key: f.get_tensor(key) for key in f.keys()}
     except SafetensorError as error:
@@ -250,7 +250,7 @@ def project_rows(rows, projection: Projection, path: str | os.PathLike | None = 
     if path is None:
         return np.concatenate([projection(chunk) for _, chunk in read_chunks(rows, chunk_size)] or
                               [np.zeros((0, projection.dim), np.float32)])
-    store = DescriptorStore(path, len(rows), projection.dim)
+    store = open_store(path, len(rows), projection.dim)
     for _, chunk in read_chunks(rows, chunk_size):
         store.append(projection(chunk))
     return store.close()

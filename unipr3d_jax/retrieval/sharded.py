@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from unipr3d_jax.retrieval.projection import Moments, Projection, ProjectionSettings, moments_of
+from unipr3d_jax.locations import location
 from unipr3d_jax.retrieval.store import read_chunks
 
 # Global indices travel as int32 (JAX's default integer): room for 2**31 - 1 database rows.
@@ -46,7 +47,7 @@ class DatabaseShard:
 
 def shard_store_path(path: str | Path, process: int, count: int) -> Path:
     """`<stem>.process-<i>-of-<n>.npy` beside a store path `<stem>.npy`: one file per process."""
-    path = Path(path)
+    path = location(path, "store")
     return path.with_name(f"{path.stem}.process-{process}-of-{count}{path.suffix}")
 
 

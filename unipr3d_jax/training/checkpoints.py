@@ -22,6 +22,7 @@ import orbax.checkpoint as ocp
 from flax import traverse_util
 
 from unipr3d_jax.cli import first_line
+from unipr3d_jax.locations import absolute, location
 from unipr3d_jax.staging import remove_staging
 from unipr3d_jax.training.step import TrainState
 from unipr3d_jax.weights.model_dir import quiet_orbax_failures, quiet_storage_reads, storage_reason
@@ -59,7 +60,7 @@ class TrainCheckpoints:
         # a view of a buffer the next (donating) step reuses, so CPU runs save synchronously.
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                enable_async_checkpointing=jax.default_backend() != "cpu")
-        self._manager = ocp.CheckpointManager(Path(directory).absolute(), options=options)
+        self._manager = ocp.CheckpointManager(absolute(location(directory, "checkpoints")), options=options)
         quiet_orbax_failures()  # a failed save is raised here as CheckpointWriteError, one line
         self._every = every_steps
         self._last_saved = self._manager.latest_step()
@@ -74,7 +75,7 @@ class TrainCheckpoints:
     def set_aside(self, step: int) -> Path:
         """Renames an unreadable checkpoint to <step>.damaged (kept for inspection, no longer a step), so that the
         run can save that step again."""
-        source = Path(self._manager.directory) / str(step)
+        source = self._manager.directory / str(step)
         target = source.with_name(f"{step}.damaged")
         if jax.process_index() == 0:
             source.rename(target)
@@ -114,7 +115,7 @@ class TrainCheckpoints:
         became of it, for the error."""
         if jax.process_index() != 0:
             return ""
-        left = [p for p in Path(self._manager.directory).glob(f"{step}.orbax-checkpoint-tmp*")
+        left = [p for p in self._manager.directory.glob(f"{step}.orbax-checkpoint-tmp*")
                 if not remove_staging(p)]
         return f"its partial copy {left[0]} could not be removed; " if left else "nothing of it was left behind; "
 

@@ -12,9 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import shutil
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -27,6 +25,7 @@ from unipr3d_jax.config import RUNTIME_FIELDS, UniPR3DConfig
 from unipr3d_jax.data.registry import load_dataset
 from unipr3d_jax.evaluation import evaluate_places
 from unipr3d_jax.inference import Describer
+from unipr3d_jax.locations import location, remove_tree
 from unipr3d_jax.model import UniPR3D, init_unipr3d
 from unipr3d_jax.sharding import abstract_on_mesh, global_batch, initialize_distributed, make_mesh, put_on_mesh
 from unipr3d_jax.training import mining
@@ -143,7 +142,7 @@ class Run:
         check_config(config)
         compile_cache.enable(config.compile_cache, "config.compile_cache")
         self.config = config
-        self.workdir = Path(config.workdir)
+        self.workdir = location(config.workdir, "config.workdir")
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.lock = WorkdirLock(self.workdir)
         if jax.process_index() == 0:  # the processes of one run share the workdir; the lock keeps other runs out
@@ -402,7 +401,7 @@ class Run:
         if jax.process_index() != 0:
             return
         target = self.workdir / "model"
-        shutil.rmtree(target, ignore_errors=True)
+        remove_tree(target)
         provenance = {"trained_by": "unipr3d_jax train.py", "step": int(state.step), "workdir": str(self.workdir)}
         write_model_dir(target, model_config, variables, provenance)
 

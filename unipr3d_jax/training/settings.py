@@ -3,8 +3,6 @@ recipe needs. `check_config` rejects a config that cannot run before anything is
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 from ml_collections import ConfigDict, config_dict
 
@@ -12,6 +10,7 @@ from unipr3d_jax.compile_cache import default_folder
 from unipr3d_jax.config import BackboneConfig, UniPR3DConfig, platform_compute_dtype, tiny_unipr3d
 from unipr3d_jax.data.pipelines import DEFAULT_READ_AHEAD
 from unipr3d_jax.data.registry import DATASETS, dataset_folder
+from unipr3d_jax.locations import LocationError, is_bucket, location
 from unipr3d_jax.sharding import DISTRIBUTED_DEFAULTS
 from unipr3d_jax.training.data import KINDS, SOURCES
 from unipr3d_jax.training.optimizer import SCHEDULES
@@ -177,13 +176,19 @@ def check_settings(config: ConfigDict, device_count: int | None = None) -> None:
 
 
 def check_paths(config: ConfigDict) -> None:
-    """Data and weights must exist (before minutes of loading or compiling are spent)."""
+    """Data and weights must exist (before minutes of loading or compiling are spent); every location is a local
+    path or a gs:// URL."""
+    _location(config, "workdir")
     if config.data.source == "tfds":
-        if not config.data.tfds_dir or not (Path(config.data.tfds_dir) / "dataset_info.json").is_file():
+        if not config.data.tfds_dir or not (_location(config, "data.tfds_dir") / "dataset_info.json").is_file():
             _fail("data.tfds_dir", f"{config.data.tfds_dir!r} is not a TFDS build (a folder with dataset_info.json)")
     elif not config.data.root:
         _fail("data.root", f"set it to the {config.data.kind} dataset folder")
-    elif not Path(config.data.root).is_dir():
+    elif is_bucket(_location(config, "data.root")):
+        _fail("data.root", f"{config.data.root}: a dataset folder is read from a local disk or a mount (Cloud "
+                           "Storage FUSE: docs/datasets.md); from a bucket, train from its TFDS build "
+                           "(data.source=tfds, data.tfds_dir=gs://...)")
+    elif not _location(config, "data.root").is_dir():
         _fail("data.root", f"{config.data.root} is not a directory")
     init = config.init
     if not init.backbone and not init.random:
@@ -191,14 +196,27 @@ def check_paths(config: ConfigDict) -> None:
                                "model.safetensors converted/vggt_1b), or set init.random=True to train from scratch")
     for key in ("backbone", "heads"):
         path = init[key]
-        if path and not str(path).startswith(HUB_PREFIX) and not Path(path).exists():  # hub ids load as files do
+        if path and not str(path).startswith(HUB_PREFIX) and not _location(config, f"init.{key}").exists():
             _fail(f"init.{key}", f"{path} does not exist")
     v = config.validation
     if v.dataset:
+        if is_bucket(_location(config, "validation.data_root")):
+            _fail("validation.data_root", f"{v.data_root}: evaluation sets are read from a local disk or a mount")
         root = dataset_folder(v.dataset, v.data_root)
         if not v.data_root or not root.is_dir():
             _fail("validation.data_root", f"{v.dataset} is read from <data_root>/{DATASETS[v.dataset].folder}, "
                                           f"which does not exist (data_root={v.data_root!r})")
+
+
+def _location(config: ConfigDict, key: str):
+    """The location a dotted key names; a ConfigError naming the key for a scheme nothing handles."""
+    value = config
+    for part in key.split("."):
+        value = value[part]
+    try:
+        return location(value, f"config.{key}")
+    except LocationError as error:
+        raise ConfigError(str(error)) from None
 
 
 def tiny_model(c: ConfigDict) -> None:

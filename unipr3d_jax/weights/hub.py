@@ -12,6 +12,7 @@ import hashlib
 import os
 from pathlib import Path
 
+from unipr3d_jax.locations import is_bucket, location
 from unipr3d_jax.provenance import content_digest
 
 HUB_PREFIX = "hf://"
@@ -19,10 +20,15 @@ DEFAULT_FILE = "model.safetensors"
 
 
 def checkpoint_path(src: str | os.PathLike) -> Path:
-    """A local path for a checkpoint: `src` itself, or the cached copy of an hf:// file (downloaded if needed)."""
+    """A readable location of a checkpoint: `src` itself (a local path, or a model directory in a bucket), or the
+    cached copy of an hf:// file (downloaded if needed)."""
     text = os.fspath(src)
     if not text.startswith(HUB_PREFIX):
-        return Path(src)
+        path = location(src, "checkpoint")
+        if is_bucket(path) and not path.is_dir():
+            raise ValueError(f"{text}: a checkpoint file is read from a local disk or the Hub; in a bucket, model "
+                             "directories are read (convert it into one, or copy the file out of the bucket)")
+        return path
     parts = text[len(HUB_PREFIX):].split("/")
     if len(parts) < 2 or not all(parts):
         raise ValueError(f"{text}: expected hf://owner/name or hf://owner/name/path/in/repo")

@@ -5,7 +5,8 @@
     <dir>/provenance.json   where the weights came from (the conversion report, or the training run)
     <dir>/files.json        every file of variables/ with its size and sha256 (format 2 on)
 
-A directory appears atomically (written beside it, then renamed). Directories written before `format_version`
+A local directory appears atomically (written beside it, then renamed). A bucket has no rename: the directory is
+written in place and files.json, written last, commits it; a directory without it is refused. Directories written before `format_version`
 existed (with `conversion_report.json` instead of `provenance.json`) are version 0 and read the same way, as are
 those of version 1 (without files.json). A missing, cut or changed file of variables/ is refused naming it, before
 any array is read.
@@ -26,6 +27,7 @@ from flax import traverse_util
 
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.config import ModelConfig, model_config_from_dict, model_config_to_dict
+from unipr3d_jax.locations import absolute, files_under, is_bucket, location, size_of
 from unipr3d_jax.model import variable_shapes
 from unipr3d_jax.provenance import content_digest
 from unipr3d_jax.staging import remove_staging, staging_path
@@ -72,7 +74,7 @@ def this_process_checkpointer():
 
 
 def check_output_free(dst: str | os.PathLike) -> Path:
-    dst = Path(dst).absolute()
+    dst = absolute(location(dst, "output"))
     if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
         raise FileExistsError(f"{dst}: already exists; choose a new output directory or remove it")
     return dst
@@ -80,19 +82,17 @@ def check_output_free(dst: str | os.PathLike) -> Path:
 
 def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, provenance: dict) -> Path:
     """Writes variables, config and provenance into a temporary sibling, then renames it to `dst` (which must not
-    exist, or be empty)."""
+    exist, or be empty); in a bucket into `dst` itself, files.json last."""
     dst = check_output_free(dst)
+    if is_bucket(dst):
+        return _write_in_place(dst, config, variables, provenance)
     dst.parent.mkdir(parents=True, exist_ok=True)
     staging = staging_path(dst)
     staging.mkdir()
     quiet_orbax_failures()
     checkpointer = this_process_checkpointer()
     try:
-        checkpointer.save(staging / VARIABLES_DIR, variables)
-        checkpointer.wait_until_finished()
-        (staging / CONFIG_FILE).write_text(config_to_json(config) + "\n")
-        (staging / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
-        (staging / FILES_FILE).write_text(json.dumps(variables_files(staging / VARIABLES_DIR), indent=1) + "\n")
+        _write_files(staging, checkpointer, config, variables, provenance)
         if dst.exists():
             dst.rmdir()
         os.replace(staging, dst)
@@ -100,6 +100,25 @@ def write_model_dir(dst: str | os.PathLike, config: ModelConfig, variables, prov
         raise OSError(f"{dst}: not written ({first_line(error)}); {_discard(staging, checkpointer)}") from error
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    return dst
+
+
+def _write_files(folder: Path, checkpointer, config: ModelConfig, variables, provenance: dict) -> None:
+    checkpointer.save(folder / VARIABLES_DIR, variables)
+    checkpointer.wait_until_finished()
+    (folder / CONFIG_FILE).write_text(config_to_json(config) + "\n")
+    (folder / PROVENANCE_FILE).write_text(json.dumps(provenance, indent=2) + "\n")
+    (folder / FILES_FILE).write_text(json.dumps(variables_files(folder / VARIABLES_DIR), indent=1) + "\n")
+
+
+def _write_in_place(dst, config: ModelConfig, variables, provenance: dict):
+    quiet_orbax_failures()
+    checkpointer = this_process_checkpointer()
+    try:
+        _write_files(dst, checkpointer, config, variables, provenance)
+    except (OSError, ValueError) as error:
+        raise OSError(f"{dst}: not written ({first_line(error)}); what was written there has no {FILES_FILE} and is "
+                      "refused as incomplete: remove it before writing again") from error
     return dst
 
 
@@ -133,14 +152,17 @@ def quiet_orbax_failures() -> None:
 
 def variables_files(folder: Path) -> dict:
     """{path under `folder`: {"bytes", "sha256"}} of every file in it."""
-    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": content_digest(p)}
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(folder)): {"bytes": size_of(p), "sha256": content_digest(p)}
+            for p in files_under(folder)}
 
 
 def _recorded_files(directory: Path) -> dict | None:
     """files.json's record (None for a directory of a version before it)."""
     path = directory / FILES_FILE
     if not path.is_file():
+        if is_bucket(directory):
+            raise ModelDirError(f"{path}: missing, so the model directory in the bucket was not completely written "
+                                "(files.json is its last file); write it again")
         if json.loads((directory / CONFIG_FILE).read_text()).get("format_version", 0) >= 2:
             raise ModelDirError(f"{path}: missing (a model directory of format 2 lists its files there); convert or "
                                 "export the model again")
@@ -160,8 +182,8 @@ def _check_files(directory: Path, recorded: dict) -> None:
         if not path.is_file():
             raise ModelDirError(f"{path}: missing (listed in {directory / FILES_FILE}); the model directory is "
                                 "incomplete: copy it again, or convert or export the model again")
-        if path.stat().st_size != size:
-            raise ModelDirError(f"{path}: {path.stat().st_size} bytes where {directory / FILES_FILE} records {size}; "
+        if size_of(path) != size:
+            raise ModelDirError(f"{path}: {size_of(path)} bytes where {directory / FILES_FILE} records {size}; "
                                 "the model directory is damaged: copy it again, or convert or export the model again")
         if content_digest(path) != digest:
             raise ModelDirError(f"{path}: its sha256 differs from the one {directory / FILES_FILE} records; the model "
@@ -207,7 +229,7 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
     try:
         with quiet_storage_reads():
             stored = traverse_util.flatten_dict(
-                checkpointer.metadata(directory.absolute() / VARIABLES_DIR).item_metadata.tree)
+                checkpointer.metadata(absolute(directory) / VARIABLES_DIR).item_metadata.tree)
     except Exception as error:  # noqa: BLE001 - Orbax and TensorStore raise many types for missing files
         raise ModelDirError(f"{directory / VARIABLES_DIR}: an incomplete or damaged Orbax checkpoint "
                             f"({storage_reason(error)})") from error
@@ -224,7 +246,7 @@ def read_model_dir(directory: Path, runtime_changes: dict, allow_non_finite: boo
                                            for p, s in expected.items()})
     try:
         with quiet_storage_reads():
-            variables = checkpointer.restore(directory.absolute() / VARIABLES_DIR, target)
+            variables = checkpointer.restore(absolute(directory) / VARIABLES_DIR, target)
     except Exception as error:  # noqa: BLE001 - as above
         raise ModelDirError(f"{directory / VARIABLES_DIR}: the stored arrays cannot be read, the checkpoint is "
                             f"incomplete or damaged ({storage_reason(error)})") from error
