@@ -13,10 +13,10 @@ from unipr3d_jax.folder_lock import FolderInUse, FolderLock
 from unipr3d_jax.locations import LocationError, absolute, atomic_write, is_bucket, location
 
 
-def test_local_paths_stay_paths_and_bucket_urls_become_epaths(tmp_path):
+def test_local_paths_stay_paths_and_bucket_urls_become_epaths(tmp_path, gcs):
     assert location(tmp_path / "a") == tmp_path / "a" and isinstance(location(str(tmp_path)), Path)
     assert location("relative/dir") == Path("relative/dir")
-    bucket = location("gs://some-bucket/run")
+    bucket = location(gcs.make_bucket("some-bucket") + "/run")
     assert is_bucket(bucket) and os.fspath(bucket / "x.json") == "gs://some-bucket/run/x.json"
     assert location(bucket) is bucket and absolute(bucket) is bucket
     assert not is_bucket(tmp_path) and not is_bucket("gs://some-bucket/run")
@@ -26,6 +26,23 @@ def test_local_paths_stay_paths_and_bucket_urls_become_epaths(tmp_path):
 def test_a_scheme_nothing_handles_is_refused_naming_it(url):
     with pytest.raises(LocationError, match=f"--index: {url}: no storage here handles {url.split(':')[0]}:"):
         location(url, "--index")
+
+
+def test_a_bucket_that_does_not_exist_is_refused_naming_the_url(gcs):
+    with pytest.raises(LocationError, match="--index: gs://no-such-bucket/index: the bucket no-such-bucket does not "
+                                            "exist"):
+        location("gs://no-such-bucket/index", "--index")
+
+
+def test_a_bucket_url_without_credentials_is_refused_at_once(tmp_path):
+    script = ("from unipr3d_jax.locations import location\n"
+              "try:\n    location('gs://runs/seq5', 'config.workdir')\n"
+              "except ValueError as error:\n    print(error)\n")
+    env = {k: v for k, v in os.environ.items() if k != "STORAGE_EMULATOR_HOST"}
+    refused = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                             env=dict(env, GOOGLE_APPLICATION_CREDENTIALS=str(tmp_path / "missing.json")))
+    assert refused.stdout.startswith("config.workdir: gs://runs/seq5: no Google Cloud credentials (File "
+                                     f"{tmp_path / 'missing.json'} was not found"), refused.stdout + refused.stderr
 
 
 def test_an_atomic_write_to_a_bucket_replaces_the_object_whole(gcs):

@@ -68,6 +68,24 @@ def test_stablehlo_export_runs_without_the_model_code(tiny_model, tmp_path, caps
 
 
 @pytest.mark.slow
+def test_a_stablehlo_export_into_a_bucket_is_the_local_one(tiny_model, tmp_path, gcs, capsys):
+    from unipr3d_jax.export import run_stablehlo
+    from unipr3d_jax.locations import location
+
+    bucket = location(gcs.make_bucket("exports"))
+    for out in (str(bucket / "hlo"), str(tmp_path / "hlo")):
+        assert main([str(tiny_model), out, "--format", "stablehlo", "--image-size", "42x56"]) == 0
+        assert _report(capsys)["max_abs_difference"] <= TOLERANCE
+    assert sorted(p.name for p in (bucket / "hlo").iterdir()) == ["program.bin", "weights.safetensors"]
+    for name in ("program.bin", "weights.safetensors"):
+        assert (bucket / "hlo" / name).read_bytes() == (tmp_path / "hlo" / name).read_bytes()
+    images = np.random.default_rng(1).uniform(size=(1, 1, 42, 56, 3)).astype(np.float32)
+    np.testing.assert_array_equal(run_stablehlo(bucket / "hlo", images), run_stablehlo(tmp_path / "hlo", images))
+    assert main([str(tiny_model), str(bucket / "hlo"), "--format", "stablehlo", "--image-size", "42x56"]) == 1
+    assert f"{bucket / 'hlo'}: already exists" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_onnx_export_of_a_full_width_model_at_depth_one(tmp_path, capsys):
     config = UniPR3DConfig(preset("vggt_1b", depth=1, dino_depth=1))  # 1024 wide, 16 heads, the released heads
     model, variables = init_unipr3d(config, jax.random.key(0))

@@ -151,6 +151,28 @@ def test_a_run_in_a_bucket_killed_mid_epoch_resumes_to_the_losses_of_a_run_never
     assert not (workdir / "train.lock").exists() and list(tmp_path.iterdir()) == []  # no local "gs:" folder
 
 
+@pytest.mark.slow
+def test_a_tfds_build_written_to_a_bucket_trains_as_the_folder_does(world, straight, gcs, tmp_path):
+    from unipr3d_jax.locations import location
+
+    data_dir = location(gcs.make_bucket("tfds-builds")) / "tfds"
+    env = jax_process_env(UNIPR3D_BUCKET_CACHE=str(tmp_path / "cache"))
+    build = [sys.executable, "-m", "unipr3d_jax.data.build_tfds", "msls", "--manual-dir", str(world / "msls"),
+             "--data-dir", str(data_dir)]
+    for said in ("built", "up to date"):
+        built = subprocess.run(build, capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert built.returncode == 0 and f"msls: {said}" in built.stdout, built.stderr[-2000:]
+    in_bucket = data_dir / "msls" / "1.0.0"
+    assert (in_bucket / "dataset_info.json").is_file() and list(in_bucket.glob("msls-train.array_record-*"))
+    run = subprocess.run(_command(world, tmp_path / "run", 4) + [
+        "--config.data.source=tfds", f"--config.data.tfds_dir={in_bucket}"], capture_output=True, text=True,
+        env=env, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert [r["loss"] for r in read_metrics(tmp_path / "run")] == [r["loss"] for r in read_metrics(straight)][:4]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]  # the build's copy, and no "gs:" folder
+    assert any((tmp_path / "cache" / "tfds-builds" / "tfds" / "msls" / "1.0.0").glob("msls-train.array_record-*"))
+
+
 def _in_process_config(world, workdir, steps):
     config = _load_config("configs/seq5.py", "tiny")
     config.model.backbone.update(depth=1, dino_depth=1)

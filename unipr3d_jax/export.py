@@ -28,6 +28,7 @@ import json
 import os
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -35,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unipr3d_jax.cli import add_batch_size, add_image_size, first_line, positive_int
+from unipr3d_jax.locations import absolute, files_under, is_bucket, local_file, location, remove_tree, upload
 from unipr3d_jax.staging import staging_path
 from unipr3d_jax.weights.hub import HUB_PREFIX
 
@@ -102,8 +104,10 @@ def export_stablehlo(model, variables, out: Path, input_shape: tuple[int, ...]) 
 def run_stablehlo(folder: Path, images: np.ndarray) -> np.ndarray:
     from safetensors.numpy import load_file
 
+    folder = location(folder, "StableHLO folder")
     exported = jax.export.deserialize(bytearray((folder / PROGRAM_FILE).read_bytes()))
-    weights = load_file(str(folder / WEIGHTS_FILE))
+    with local_file(folder / WEIGHTS_FILE) as local:
+        weights = load_file(str(local))
     return np.asarray(exported.call([weights[k] for k in sorted(weights)], images))
 
 
@@ -113,14 +117,14 @@ def _outputs(out: Path, fmt: str) -> list[Path]:
 
 def check_output(out, checkpoint, fmt: str, overwrite: bool = False) -> Path:
     """`out` as an absolute path, after refusing an existing output (unless `overwrite`) and the checkpoint itself."""
-    out = Path(out).absolute()
-    if not str(checkpoint).startswith(HUB_PREFIX):
+    out = absolute(location(out, "out"))
+    if not str(checkpoint).startswith(HUB_PREFIX) and not is_bucket(out) and not is_bucket(location(checkpoint)):
         source = Path(checkpoint).resolve()
         for path in _outputs(out, fmt):
             resolved = path.resolve()
             if resolved == source or source in resolved.parents or resolved in source.parents:
                 raise ValueError(f"{path}: is, or holds, the checkpoint being exported; choose another output")
-    existing = [str(p) for p in _outputs(out, fmt) if p.exists() or p.is_symlink()]
+    existing = [str(p) for p in _outputs(out, fmt) if p.exists() or (not is_bucket(p) and p.is_symlink())]
     if existing and not overwrite:
         raise FileExistsError(f"{', '.join(existing)}: already exists; choose a new output or pass --overwrite")
     return out
@@ -130,7 +134,19 @@ def check_output(out, checkpoint, fmt: str, overwrite: bool = False) -> Path:
 def _staged(out: Path):
     """Where to write the export (a path in a fresh folder beside `out`, under `out`'s name); once the block ends
     without error, what was written there replaces its namesakes beside `out`. The folder is removed either way, and
-    one a killed export left is removed by the next (`staging`)."""
+    one a killed export left is removed by the next (`staging`). In a bucket, the folder is a local temporary one,
+    uploaded file by file once the block ends: an .onnx file after its .data, a StableHLO program after its
+    weights, so that a stopped upload leaves no file that reads as a whole export."""
+    if is_bucket(out):
+        with tempfile.TemporaryDirectory(prefix="unipr3d-export-") as folder:
+            yield Path(folder) / out.name
+            for entry in sorted(Path(folder).iterdir(), reverse=True):
+                target = out.parent / entry.name
+                remove_tree(target)
+                files = files_under(entry) if entry.is_dir() else [entry]
+                for file in sorted(files, key=lambda f: f.name == PROGRAM_FILE):
+                    upload(file, target / file.relative_to(entry) if entry.is_dir() else target)
+        return
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = staging_path(out)
     staging.mkdir()

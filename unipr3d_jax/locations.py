@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 BUCKET_SCHEMES = ("gs",)
+CACHE_VARIABLE, DEFAULT_CACHE = "UNIPR3D_BUCKET_CACHE", "~/.cache/unipr3d_jax/buckets"
 _SCHEME = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*):/")  # "gs://b" and "gs:/b", the second made by pathlib of the first
 
 
@@ -45,9 +46,38 @@ def location(value: str | os.PathLike, what: str = "path"):
 
         if importlib.util.find_spec("gcsfs") is None:
             raise LocationError(f"{what}: {text}: gs:// locations need gcsfs: pip install 'unipr3d-jax[gcs]'")
+        _check_bucket(text[len("gs://"):].split("/")[0], what, text)
         return epath.Path(text)
     raise LocationError(f"{what}: {text}: no storage here handles {name}:{'//' if '://' in text else '/'} "
                         f"locations; give a local path or a gs://bucket/... URL")
+
+
+_BUCKETS_SEEN: set[str] = set()
+
+
+def _check_bucket(bucket: str, what: str, text: str) -> None:
+    """Refuses, once per bucket and process, a bucket URL without credentials or whose bucket does not exist
+    (gcsfs would fall back to anonymous access, and write nothing only after a minute of retries)."""
+    if bucket in _BUCKETS_SEEN:
+        return
+    if "STORAGE_EMULATOR_HOST" not in os.environ:  # an emulator takes any request
+        import google.auth
+        from google.auth.exceptions import DefaultCredentialsError
+
+        try:
+            google.auth.default()
+        except DefaultCredentialsError as error:
+            raise LocationError(f"{what}: {text}: no Google Cloud credentials ({str(error).splitlines()[0]}); "
+                                "run `gcloud auth application-default login` or set GOOGLE_APPLICATION_CREDENTIALS"
+                                ) from None
+    filesystem, _ = _filesystem(f"gs://{bucket}")
+    try:
+        exists = filesystem.exists(bucket)
+    except OSError as error:
+        raise LocationError(f"{what}: {text}: the bucket {bucket} cannot be reached ({error})") from None
+    if not exists:
+        raise LocationError(f"{what}: {text}: the bucket {bucket} does not exist (or these credentials cannot see it)")
+    _BUCKETS_SEEN.add(bucket)
 
 
 def under(root, name: str):
@@ -164,6 +194,33 @@ def _filesystem(path):
     import fsspec
 
     return fsspec.core.url_to_fs(os.fspath(path))
+
+
+def mirrored(folder, what: str) -> Path:
+    """A local copy of a bucket folder, for readers that open local files only (ArrayRecord's): kept under
+    $UNIPR3D_BUCKET_CACHE (default ~/.cache/unipr3d_jax/buckets) by bucket and path, each file downloaded again only
+    when its object's size or generation changed. A local folder is returned as it is."""
+    if not is_bucket(folder):
+        return Path(folder)
+    filesystem, key = _filesystem(folder)
+    cache = Path(os.environ.get(CACHE_VARIABLE, DEFAULT_CACHE)).expanduser() / key
+    found = filesystem.find(key, detail=True)
+    if not found:
+        raise FileNotFoundError(f"{what}: {folder}: no objects there")
+    from tqdm import tqdm
+
+    for name, info in tqdm(sorted(found.items()), desc=f"copying {folder}", unit="file", leave=False):
+        local = cache / os.path.relpath(name, key)
+        identity = f"{info['size']}\0{info.get('generation', info.get('mtime'))}"
+        stamp = local.with_name(f".{local.name}.identity")
+        if local.is_file() and stamp.is_file() and stamp.read_text() == identity:
+            continue
+        local.parent.mkdir(parents=True, exist_ok=True)
+        staging = local.with_name(f".{local.name}.partial-{os.getpid()}")
+        filesystem.get_file(name, os.fspath(staging))
+        os.replace(staging, local)
+        stamp.write_text(identity)
+    return cache
 
 
 def create_exclusively(path, data: bytes) -> bool:

@@ -9,16 +9,22 @@ files), its path relative to the dataset root, and its table values. Records fol
 (`tables/paths.txt`), and `tables/` keeps a copy of the dataset's own tables. The datasets cannot be downloaded
 automatically: the manual dir is the dataset folder in its usual layout (docs/datasets.md). Users who have
 TensorFlow can run the same builders with `tfds build` (it imports TensorFlow at start-up).
+
+A `--data-dir gs://...` build is made in a local temporary folder (ArrayRecord writes local files only), then
+uploaded file by file, its dataset_info.json last: a folder without it is no build (an upload stopped part way is
+removed by the next build).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 from unipr3d_jax.data.image_records import IMAGE_FILES_FILE, PATHS_FILE, TABLES, import_tfds
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.locations import files_under, is_bucket, location, remove_tree, upload
 from unipr3d_jax.provenance import files_digest
 
 DATASETS = ("gsv_cities", "msls")  # the keys of tfds_builders.BUILDERS
@@ -40,6 +46,9 @@ def build(name: str, manual_dir, data_dir) -> tuple[Path, bool]:
     tfds = import_tfds()
     from unipr3d_jax.data.tfds_builders import BUILDERS
 
+    data_dir = location(data_dir, "--data-dir")
+    if is_bucket(data_dir):
+        return _build_into_bucket(name, manual_dir, data_dir)
     builder = BUILDERS[name](data_dir=str(data_dir), file_format="array_record")
     target = Path(builder.data_path)
     if target.exists():
@@ -49,6 +58,28 @@ def build(name: str, manual_dir, data_dir) -> tuple[Path, bool]:
                                "to rebuild, or give another --data-dir")
         return target, False
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
+    return target, True
+
+
+def _build_into_bucket(name: str, manual_dir: Path, data_dir) -> tuple[Path, bool]:
+    from unipr3d_jax.data.tfds_builders import BUILDERS
+
+    with tempfile.TemporaryDirectory(prefix="unipr3d-tfds-") as staging:
+        builder = BUILDERS[name](data_dir=staging, file_format="array_record")
+        local = Path(builder.data_path)
+        target = data_dir / local.relative_to(staging)
+        if (target / "dataset_info.json").is_file():
+            differences = _differences(builder, manual_dir, target)
+            if differences:
+                raise DatasetError(f"{target}: built earlier from other contents ({'; '.join(differences)}); remove "
+                                   "it to rebuild, or give another --data-dir")
+            return target, False
+        remove_tree(target)  # an upload stopped part way
+        built, _ = build(name, manual_dir, staging)
+        files = files_under(built)
+        last = built / "dataset_info.json"
+        for path in [p for p in files if p != last] + [last]:
+            upload(path, target / path.relative_to(built))
     return target, True
 
 
@@ -79,7 +110,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.data.build_tfds", description=__doc__.split("\n")[0])
     parser.add_argument("dataset", choices=DATASETS)
     parser.add_argument("--manual-dir", required=True, help="the dataset folder, in its usual layout")
-    parser.add_argument("--data-dir", required=True, help="where TFDS builds go (<data-dir>/<dataset>/<version>)")
+    parser.add_argument("--data-dir", required=True, help="where TFDS builds go (<data-dir>/<dataset>/<version>; a folder or gs://...)")
     args = parser.parse_args(argv)
     try:
         out, built = build(args.dataset, args.manual_dir, args.data_dir)

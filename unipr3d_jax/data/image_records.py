@@ -12,6 +12,7 @@ import numpy as np
 from unipr3d_jax.cli import first_line
 from unipr3d_jax.data.decode import check_model_size, decode_rgb, resize_rgb
 from unipr3d_jax.data.records import DatasetError
+from unipr3d_jax.locations import location, mirrored
 
 TABLES = "tables"
 PATHS_FILE = "paths.txt"
@@ -36,7 +37,7 @@ class RecordImages:
     """A TFDS build's images by relative path; opened lazily, so it pickles into grain's worker processes."""
 
     def __init__(self, directory):
-        self.directory = Path(directory)
+        self.directory = mirrored(location(directory, "data.tfds_dir"), "data.tfds_dir")  # a bucket's: copied here
         if not (self.directory / "dataset_info.json").is_file() or not (self.tables_root / PATHS_FILE).is_file():
             raise DatasetError(f"{self.directory}: not a TFDS build of this project (expected dataset_info.json and "
                                f"{TABLES}/{PATHS_FILE}; build one with python -m unipr3d_jax.data.build_tfds)")

@@ -15,6 +15,7 @@ from pathlib import Path
 import jax
 
 from unipr3d_jax.attention import FUSED_KERNEL_PLATFORM
+from unipr3d_jax.locations import LocationError, atomic_write, is_bucket, location
 from unipr3d_jax.plan.compiled import MAX_BATCH, Verdict, compile_for, find_batch, program_flops
 from unipr3d_jax.plan.programs import build, check_settings, counting_config, is_training_config
 from unipr3d_jax.plan.targets import Target, resolve
@@ -208,8 +209,13 @@ def _cpus() -> int:
 
 def check_json_destination(path: str) -> None:
     """--json must name a file that can be written (checked before the compiles, which take minutes at full
-    size)."""
-    target = Path(path)
+    size): locally or in a bucket."""
+    try:
+        target = location(path, "--json")
+    except LocationError as error:
+        raise ValueError(str(error)) from None
+    if is_bucket(target):
+        return
     if target.is_dir():
         raise ValueError(f"--json {path}: is a directory; name a file, e.g. {target / 'plan.json'}")
     existing = next(folder for folder in target.absolute().parents if folder.exists())
@@ -223,11 +229,8 @@ def check_json_destination(path: str) -> None:
 
 
 def write_json(path: str, result: dict) -> None:
-    """Whole or not at all: a temporary file beside `path`, renamed over it."""
-    target = Path(path)
-    with tempfile.NamedTemporaryFile("w", dir=target.parent, prefix=f".{target.name}.", delete=False) as file:
-        file.write(json.dumps(result, indent=2) + "\n")
-    os.replace(file.name, target)
+    """Whole or not at all (`locations.atomic_write`)."""
+    atomic_write(location(path, "--json"), lambda f: f.write((json.dumps(result, indent=2) + "\n").encode()))
     _say(f"wrote {path}")
 
 
