@@ -37,7 +37,12 @@ class GCSServer:
     def __init__(self, folder: Path):
         self.folder, self.port = folder, _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self._log = open(folder / "server.log", "wb")
+        self.start()
+
+    def start(self) -> None:
+        """Starts the server (again, after `stop`: on the same port, with the objects it held)."""
+        folder = self.folder
+        self._log = open(folder / "server.log", "ab")
         self.process = subprocess.Popen(
             [str(_binary()), "-scheme", "http", "-backend", "filesystem", "-filesystem-root", str(folder / "data"),
              "-host", "127.0.0.1", "-port", str(self.port), "-external-url", self.url, "-log-level", "warn"],

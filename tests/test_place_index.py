@@ -206,6 +206,39 @@ def test_an_index_of_photos_in_a_bucket_built_into_the_bucket_appended_to_and_qu
     assert sorted(p.name for p in tmp_path.iterdir()) == ["local"]
 
 
+@pytest.mark.slow
+def test_a_build_whose_bucket_server_stops_is_one_error_line_and_resumes_once_it_is_back(setup, tmp_path):
+    from gcs_server import GCSServer
+
+    server = GCSServer(tmp_path)  # its own: stopped part way
+    try:
+        env = jax_process_env(**server.environment())
+        index = f"{server.make_bucket('stopping')}/index"
+        command = [sys.executable, "-m", "unipr3d_jax.place_index", "build", "--images", str(setup / "walk1"),
+                   "--index", index, "--checkpoint", str(setup / "model"), "--image-size", SIZE, "--batch-size", "1"]
+        build = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 cwd=tmp_path)
+        record = tmp_path / "data" / "stopping" / "index" / "pending.npy.progress.json"  # the server's own file
+        deadline = time.monotonic() + 300
+        while not (record.is_file() and json.loads(record.read_text())["done"] >= 2) and build.poll() is None and (
+                time.monotonic() < deadline):
+            time.sleep(0.02)
+        server.stop()
+        out, err = build.communicate(timeout=300)
+        assert build.returncode == 1, out + err
+        assert err.strip().splitlines()[-1].startswith(f"error: {index}/pending.npy"), err[-2000:]
+        server.start()
+        resumed = subprocess.run(command, env=env, capture_output=True, text=True, cwd=tmp_path)
+        assert resumed.returncode == 0, resumed.stderr[-3000:]
+        assert "of them described by an interrupted build" in resumed.stdout
+    finally:
+        server.stop()
+    local = [tmp_path / "local" if part == index else part for part in command]  # the same program, never stopped
+    assert subprocess.run(local, env=jax_process_env(), capture_output=True, cwd=tmp_path).returncode == 0
+    stored = tmp_path / "data" / "stopping" / "index"  # the server keeps each object as a file of that name
+    np.testing.assert_array_equal(read_index(stored)[1], read_index(tmp_path / "local")[1])
+
+
 @pytest.mark.parametrize("killed_at", ["descriptors written", "index written", "old descriptors removed"])
 def test_a_build_stopped_at_any_write_leaves_the_old_or_the_new_index(tmp_path, monkeypatch, killed_at):
     import unipr3d_jax.locations as locations

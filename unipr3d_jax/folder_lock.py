@@ -75,8 +75,11 @@ class FolderLock:
 
     def release(self) -> None:
         if self._object:
-            self.path.unlink(missing_ok=True)
             self._object = False
+            try:
+                self.path.unlink(missing_ok=True)
+            except Exception:  # noqa: BLE001 - the bucket unreachable: the lock stays, and is taken over as stale
+                pass
         if self._file is not None:
             fcntl.flock(self._file, fcntl.LOCK_UN)
             self._file.close()

@@ -185,9 +185,13 @@ def file_identity(path) -> str:
 
 
 def upload(local: str | os.PathLike, path) -> None:
-    """Copies a local file to the bucket object `path`, which shows the old object until the upload completes."""
+    """Copies a local file to the bucket object `path`, which shows the old object until the upload completes; an
+    OSError naming the object where the upload fails (a server gone: after gcsfs's retries, about 30 s)."""
     filesystem, key = _filesystem(path)
-    filesystem.put_file(os.fspath(local), key)
+    try:
+        filesystem.put_file(os.fspath(local), key)
+    except Exception as error:  # noqa: BLE001 - aiohttp, google-auth and gcsfs raise their own types
+        raise OSError(f"{path}: not written ({type(error).__name__}: {str(error).splitlines()[0]})") from error
 
 
 def _filesystem(path):
@@ -231,4 +235,6 @@ def create_exclusively(path, data: bytes) -> bool:
         filesystem.pipe(key, data, mode="create")
     except FileExistsError:
         return False
+    except Exception as error:  # noqa: BLE001 - as in `upload`
+        raise OSError(f"{path}: not written ({type(error).__name__}: {str(error).splitlines()[0]})") from error
     return True
