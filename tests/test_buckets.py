@@ -121,3 +121,30 @@ def test_convert_writes_a_model_folder_into_a_bucket_that_loads_back_bit_for_bit
         load_unipr3d(f"{bucket}/tiny")
     assert convert_main([str(fixtures_dir / "unipr3d_tiny.safetensors"), "s4://models/tiny"]) == 1
     assert "output: s4://models/tiny: no storage here handles s4:// locations" in capsys.readouterr().err
+
+
+def test_the_planners_json_goes_to_a_bucket_whole(gcs):
+    from unipr3d_jax.plan.report import check_json_destination, write_json
+
+    target = f"{gcs.make_bucket('plans')}/runs/plan.json"
+    check_json_destination(target)
+    write_json(target, {"fits": True})
+    assert json.loads(location(target).read_text()) == {"fits": True}
+    with pytest.raises(ValueError, match="--json: s4://plans/plan.json: no storage here handles s4://"):
+        check_json_destination("s4://plans/plan.json")
+
+
+def test_compiled_programs_are_kept_in_a_bucket(gcs, tmp_path):
+    from jax_processes import jax_process_env
+
+    cache = f"{gcs.make_bucket('compiled')}/cache"
+    script = ("import jax, jax.numpy as jnp\n"
+              "from unipr3d_jax import compile_cache\n"
+              f"print(compile_cache.enable({cache!r}, 'config.compile_cache'))\n"
+              "print(float(jax.jit(lambda x: jnp.sin(x) * 3)(jnp.float32(2.0))))\n")
+    env = jax_process_env(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_COMPILATION_CACHE_DIR="")
+    ran = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert ran.returncode == 0, ran.stderr[-2000:]
+    folder = location(ran.stdout.splitlines()[0])
+    assert os.fspath(folder).startswith(f"{cache}/") and any(p.name.startswith("jit__lambda") for p in folder.iterdir())
+    assert list(tmp_path.iterdir()) == []

@@ -21,7 +21,7 @@ from pathlib import Path
 import jax
 
 from unipr3d_jax import compile_cache
-from unipr3d_jax.cli import image_size, positive_int
+from unipr3d_jax.cli import image_size, location_argument, positive_int
 from unipr3d_jax.config_files import load_config_file
 from unipr3d_jax.data import msls, synthetic
 from unipr3d_jax.data.registry import load_dataset
@@ -67,11 +67,18 @@ def format_tables(before: dict, after: dict) -> str:
     return "\n".join(lines)
 
 
+def _local_folder(text: str) -> Path:
+    """The demo renders, trains and evaluates in a local folder: a URL is refused (argparse names the option)."""
+    if "://" in text:
+        raise argparse.ArgumentTypeError(f"{text}: the demo works in a local folder")
+    return location_argument(text)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m unipr3d_jax.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--config", default=CONFIG,
                         help="training config: a file or a packaged recipe's name (default: demo, configs/demo.py)")
-    parser.add_argument("--workdir", type=Path, default=Path("runs/demo"))
+    parser.add_argument("--workdir", type=_local_folder, default=Path("runs/demo"), help="a local folder")
     parser.add_argument("--train-frames", type=positive_int, default=40, help="frames per traversal of a training city")
     parser.add_argument("--val-frames", type=positive_int, default=120,
                         help="frames per traversal of a validation city")
