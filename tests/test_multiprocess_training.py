@@ -34,14 +34,19 @@ def _seq5_on_two_processes(root: Path, workdir, env: dict, logs: Path) -> list[s
          "--config.model.backbone.depth=1", "--config.model.backbone.dino_depth=1",
          "--config.distributed.enabled=True", f"--config.distributed.coordinator_address={address}",
          "--config.distributed.num_processes=2", f"--config.distributed.process_id={i}"],
-        env=env, stdout=subprocess.DEVNULL, stderr=open(f"{logs}-{i}.txt", "w")) for i in range(2)]
+        env=env, stdout=subprocess.DEVNULL, stderr=open(f"{logs}-{i}.txt", "w"), cwd=logs.parent) for i in range(2)]
 
 
-def test_two_processes_with_their_workdir_in_a_bucket_killed_mid_epoch_resume_to_the_same_losses(tmp_path, gcs):
+def test_two_processes_with_their_workdir_in_a_bucket_killed_mid_epoch_resume_to_the_same_run(tmp_path, gcs):
+    import json
     import signal
     import time
 
+    import jax
+    import numpy as np
+
     from jax_processes import jax_process_env
+    from unipr3d_jax import load_unipr3d
     from unipr3d_jax.data.synthetic import write_msls
     from unipr3d_jax.locations import location
     from unipr3d_jax.training.metrics_log import read_metrics
@@ -61,8 +66,12 @@ def test_two_processes_with_their_workdir_in_a_bucket_killed_mid_epoch_resume_to
         host.send_signal(signal.SIGKILL)
     assert [h.wait() for h in killed] == [-signal.SIGKILL] * 2, "the run finished before it could be killed"
     assert not (workdir / "checkpoints" / "6").exists()
+    assert json.loads((workdir / "train.lock").read_text())["pid"] == killed[0].pid  # taken over on resume
     resumed = _seq5_on_two_processes(tmp_path / "msls", workdir, env, tmp_path / "resumed")
     assert [h.wait(timeout=600) for h in resumed] == [0, 0], (tmp_path / "resumed-0.txt").read_text()[-3000:]
     assert "at step 3" in (tmp_path / "resumed-0.txt").read_text()
     assert [r["loss"] for r in read_metrics(workdir)] == [r["loss"] for r in read_metrics(tmp_path / "straight")]
-    assert not (workdir / "train.lock").exists()
+    resumed_model, straight_model = (load_unipr3d(w / "model")[1] for w in (workdir, tmp_path / "straight"))
+    for a, b in zip(jax.tree.leaves(resumed_model), jax.tree.leaves(straight_model)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not (workdir / "train.lock").exists() and not list(tmp_path.glob("gs:*"))

@@ -2,7 +2,6 @@
 SIGKILL, the loss falling, stages, cached mining, validation, export, and configs that fail before compiling."""
 
 import collections
-import json
 import os
 import shutil
 import signal
@@ -123,32 +122,6 @@ def test_resume_after_sigkill_is_exact(world, straight, tmp_path):
     assert a.keys() == b.keys()
     for path in a:
         np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
-
-
-@pytest.mark.slow
-def test_a_run_in_a_bucket_killed_mid_epoch_resumes_to_the_losses_of_a_run_never_stopped(world, straight, gcs,
-                                                                                       tmp_path):
-    from unipr3d_jax.locations import location
-
-    workdir = location(gcs.make_bucket("runs")) / "seq5"
-    env = jax_process_env()  # with the server's endpoint
-    killed = subprocess.Popen(_command(world, workdir, 8), env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, cwd=tmp_path)
-    deadline = time.monotonic() + 300
-    while not (workdir / "checkpoints" / "4" / "commit_success.txt").exists() and killed.poll() is None and (
-            time.monotonic() < deadline):
-        time.sleep(0.05)
-    killed.send_signal(signal.SIGKILL)
-    assert killed.wait() == -signal.SIGKILL, "the run finished before it could be killed"
-    assert json.loads((workdir / "train.lock").read_text())["pid"] == killed.pid  # left by the killed run
-    resumed = subprocess.run(_command(world, workdir, 8), capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert resumed.returncode == 0, resumed.stdout + resumed.stderr[-3000:]
-    assert "resumed from" in resumed.stderr and "at step 4" in resumed.stderr
-    assert [r["loss"] for r in read_metrics(workdir)] == [r["loss"] for r in read_metrics(straight)]
-    a, b = _variables(straight), _variables(workdir)
-    for path in a:
-        np.testing.assert_array_equal(a[path], b[path], err_msg="/".join(path))
-    assert not (workdir / "train.lock").exists() and list(tmp_path.iterdir()) == []  # no local "gs:" folder
 
 
 @pytest.mark.slow
