@@ -181,6 +181,10 @@ def file_identity(path) -> str:
         info = filesystem.info(key)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such object") from None
+    return _object_identity(info)
+
+
+def _object_identity(info: dict) -> str:
     return f"{info['size']}\0{info.get('generation', info.get('mtime'))}"
 
 
@@ -215,7 +219,7 @@ def mirrored(folder, what: str) -> Path:
 
     for name, info in tqdm(sorted(found.items()), desc=f"copying {folder}", unit="file", leave=False):
         local = cache / os.path.relpath(name, key)
-        identity = f"{info['size']}\0{info.get('generation', info.get('mtime'))}"
+        identity = _object_identity(info)
         stamp = local.with_name(f".{local.name}.identity")
         if local.is_file() and stamp.is_file() and stamp.read_text() == identity:
             continue
