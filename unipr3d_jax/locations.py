@@ -195,7 +195,11 @@ def upload(local: str | os.PathLike, path) -> None:
     try:
         filesystem.put_file(os.fspath(local), key)
     except Exception as error:  # noqa: BLE001 - aiohttp, google-auth and gcsfs raise their own types
-        raise OSError(f"{path}: not written ({type(error).__name__}: {str(error).splitlines()[0]})") from error
+        raise _not_written(path, error) from error
+
+
+def _not_written(path, error: BaseException) -> OSError:
+    return OSError(f"{path}: not written ({type(error).__name__}: {(str(error).splitlines() or [''])[0]})")
 
 
 def _filesystem(path):
@@ -240,5 +244,5 @@ def create_exclusively(path, data: bytes) -> bool:
     except FileExistsError:
         return False
     except Exception as error:  # noqa: BLE001 - as in `upload`
-        raise OSError(f"{path}: not written ({type(error).__name__}: {str(error).splitlines()[0]})") from error
+        raise _not_written(path, error) from error
     return True
